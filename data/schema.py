@@ -1,0 +1,233 @@
+"""The planning-sample schema shared by the world, the converters, the recipes and `drive-r1 score`.
+
+One sample per keyframe, one JSON object per line. Images are files referenced by a path relative to the JSONL
+file. Frame: the ego frame at the current time, x forward, y left, metres; yaw counter-clockwise from x.
+Timing: 0.5 s per step; 4 history points at -2.0 ... -0.5 s (oldest first) and 6 future points at 0.5 ... 3.0 s.
+
+A reader validates every line; a bad record raises `DataError` naming the file, the line and the field.
+Writers write to a temporary file and rename it, so a crash never leaves a half-written dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+N_HISTORY = 4
+N_FUTURE = 6
+DT = 0.5
+COMMANDS = ("LEFT", "RIGHT", "FORWARD")
+LATERAL = ("straight", "left turn", "right turn", "left lane change", "right lane change")
+LONGITUDINAL = ("accelerate", "keep speed", "decelerate", "stop")
+VEHICLE_CATEGORIES = ("car", "truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle")
+HUMAN_CATEGORIES = ("pedestrian",)
+QA_DOMAINS = ("traffic knowledge", "element recognition", "traffic graph", "target attributes", "ego decision")
+COT_MODES = ("none", "short", "long")
+
+
+class DataError(ValueError):
+    """A bad dataset file or record. The message names the file, the line and the field."""
+
+
+@dataclass
+class Agent:
+    id: str
+    category: str
+    size: list[float]  # [length, width] in metres
+    pose: list[float]  # [x, y, yaw] now, in the ego frame
+    future: list[list[float] | None]  # 6 x ([x, y, yaw] or None when unknown)
+
+
+@dataclass
+class PlanningSample:
+    id: str
+    scene: str
+    images: list[dict[str, str]]  # [{camera, path}], path relative to the JSONL file
+    ego_history: list[list[float]]  # 4 x [x, y], oldest first
+    ego_status: dict[str, float]  # {speed m/s, accel m/s^2, yaw_rate rad/s}
+    command: str  # LEFT | RIGHT | FORWARD
+    future: list[list[float]]  # 6 x [x, y]
+    future_mask: list[int]  # 6 x 0/1
+    meta_action: dict[str, str]  # {lateral, longitudinal}
+    agents: list[Agent] = field(default_factory=list)
+    qa: list[dict[str, str]] = field(default_factory=list)  # [{domain, q, a}]
+    cot: dict[str, str] = field(default_factory=dict)  # {short, long}
+    cot_mode: str | None = None
+    # Not serialised: the directory image paths are relative to (set by the reader).
+    root: str = field(default="", repr=False, compare=False)
+
+    def image_paths(self) -> list[Path]:
+        return [Path(self.root) / im["path"] for im in self.images]
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("root")
+        if d["cot_mode"] is None:
+            d.pop("cot_mode")
+        return d
+
+
+def _fail(where: str, field_name: str, msg: str) -> DataError:
+    return DataError(f"{where}: field '{field_name}': {msg}")
+
+
+def _num(v: Any, where: str, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise _fail(where, name, f"expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _points(v: Any, n: int, dim: int, where: str, name: str) -> list[list[float]]:
+    if not isinstance(v, list) or len(v) != n:
+        got = len(v) if isinstance(v, list) else type(v).__name__
+        raise _fail(where, name, f"expected {n} points, got {got}")
+    out = []
+    for i, p in enumerate(v):
+        if not isinstance(p, list) or len(p) != dim:
+            raise _fail(where, f"{name}[{i}]", f"expected {dim} numbers, got {p!r}")
+        out.append([_num(c, where, f"{name}[{i}]") for c in p])
+    return out
+
+
+def _str(v: Any, where: str, name: str, choices: Iterable[str] | None = None) -> str:
+    if not isinstance(v, str):
+        raise _fail(where, name, f"expected a string, got {v!r}")
+    if choices is not None and v not in choices:
+        raise _fail(where, name, f"{v!r} is not one of {list(choices)}")
+    return v
+
+
+def _require(obj: dict, key: str, where: str) -> Any:
+    if key not in obj:
+        raise _fail(where, key, "missing")
+    return obj[key]
+
+
+def sample_from_json(obj: Any, where: str, root: str = "") -> PlanningSample:
+    """Validate one decoded JSON record. `where` is e.g. 'val.jsonl:12' and prefixes every error."""
+    if not isinstance(obj, dict):
+        raise DataError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+    sid = _str(_require(obj, "id", where), where, "id")
+    scene = _str(_require(obj, "scene", where), where, "scene")
+    images = _require(obj, "images", where)
+    if not isinstance(images, list):
+        raise _fail(where, "images", "expected a list")
+    for i, im in enumerate(images):
+        if not isinstance(im, dict) or not isinstance(im.get("camera"), str) or not isinstance(im.get("path"), str):
+            raise _fail(where, f"images[{i}]", f"expected {{camera, path}} strings, got {im!r}")
+    history = _points(_require(obj, "ego_history", where), N_HISTORY, 2, where, "ego_history")
+    status = _require(obj, "ego_status", where)
+    if not isinstance(status, dict):
+        raise _fail(where, "ego_status", "expected an object")
+    status = {k: _num(_require(status, k, where), where, f"ego_status.{k}") for k in ("speed", "accel", "yaw_rate")}
+    command = _str(_require(obj, "command", where), where, "command", COMMANDS)
+    future = _points(_require(obj, "future", where), N_FUTURE, 2, where, "future")
+    mask = _require(obj, "future_mask", where)
+    if not isinstance(mask, list) or len(mask) != N_FUTURE or any(m not in (0, 1) or isinstance(m, float) for m in mask):
+        raise _fail(where, "future_mask", f"expected {N_FUTURE} values of 0 or 1, got {mask!r}")
+    meta = _require(obj, "meta_action", where)
+    if not isinstance(meta, dict):
+        raise _fail(where, "meta_action", "expected an object")
+    meta = {
+        "lateral": _str(_require(meta, "lateral", where), where, "meta_action.lateral", LATERAL),
+        "longitudinal": _str(_require(meta, "longitudinal", where), where, "meta_action.longitudinal", LONGITUDINAL),
+    }
+    agents = []
+    for i, a in enumerate(obj.get("agents", [])):
+        w = f"agents[{i}]"
+        if not isinstance(a, dict):
+            raise _fail(where, w, "expected an object")
+        fut = _require(a, "future", where)
+        if not isinstance(fut, list) or len(fut) != N_FUTURE:
+            raise _fail(where, f"{w}.future", f"expected {N_FUTURE} entries")
+        fut_ok = [None if p is None else _points([p], 1, 3, where, f"{w}.future")[0] for p in fut]
+        agents.append(
+            Agent(
+                id=str(_require(a, "id", where)),
+                category=_str(_require(a, "category", where), where, f"{w}.category"),
+                size=_points([_require(a, "size", where)], 1, 2, where, f"{w}.size")[0],
+                pose=_points([_require(a, "pose", where)], 1, 3, where, f"{w}.pose")[0],
+                future=fut_ok,
+            )
+        )
+    qa = obj.get("qa", [])
+    if not isinstance(qa, list) or any(
+        not isinstance(x, dict) or not all(isinstance(x.get(k), str) for k in ("domain", "q", "a")) for x in qa
+    ):
+        raise _fail(where, "qa", "expected a list of {domain, q, a} strings")
+    cot = obj.get("cot", {})
+    if not isinstance(cot, dict) or any(not isinstance(v, str) for v in cot.values()):
+        raise _fail(where, "cot", "expected {short, long} strings")
+    cot_mode = obj.get("cot_mode")
+    if cot_mode is not None:
+        _str(cot_mode, where, "cot_mode", COT_MODES)
+    return PlanningSample(
+        id=sid, scene=scene, images=images, ego_history=history, ego_status=status, command=command,
+        future=future, future_mask=[int(m) for m in mask], meta_action=meta, agents=agents, qa=qa, cot=cot,
+        cot_mode=cot_mode, root=root,
+    )
+
+
+def iter_samples(path: str | os.PathLike, check_images: bool = False) -> Iterator[PlanningSample]:
+    """Read and validate a JSONL dataset line by line. Blank lines are skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    root = str(path.parent)
+    with open(path, encoding="utf-8") as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            where = f"{path}:{lineno}"
+            try:
+                obj = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise DataError(f"{where}: not valid JSON ({e.msg})") from None
+            s = sample_from_json(obj, where, root)
+            if check_images:
+                for i, p in enumerate(s.image_paths()):
+                    if not p.is_file():
+                        raise _fail(where, f"images[{i}].path", f"image file {p} does not exist")
+            yield s
+
+
+def read_samples(path: str | os.PathLike, check_images: bool = False) -> list[PlanningSample]:
+    samples = list(iter_samples(path, check_images))
+    seen: set[str] = set()
+    for s in samples:
+        if s.id in seen:
+            raise DataError(f"{path}: duplicate sample id {s.id!r}")
+        seen.add(s.id)
+    return samples
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write to a temp file in the same directory, fsync, then rename over `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_jsonl(path: str | os.PathLike, records: Iterable[PlanningSample | dict]) -> int:
+    """Write records atomically, one compact JSON object per line. Returns the number written."""
+    lines = []
+    for r in records:
+        obj = r.to_json() if isinstance(r, PlanningSample) else r
+        lines.append(json.dumps(obj, separators=(",", ":"), ensure_ascii=False))
+    atomic_write_text(path, "".join(line + "\n" for line in lines))
+    return len(lines)
