@@ -12,8 +12,8 @@ import sys
 COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("generate",): ("vlm.cli", "main", "generate text from a checkpoint (drive-r1 or HF Qwen2)"),
     ("data", "synth"): ("data.cli", "main_synth", "write the built-in synthetic driving world"),
-    ("data", "nuscenes"): ("data.cli", "main_nuscenes", "convert nuScenes JSON tables to planning samples"),
-    ("data", "drivelm"): ("data.cli", "main_drivelm", "convert DriveLM-nuScenes QA to planning samples"),
+    ("data", "nuscenes"): ("data.nuscenes", "main", "convert nuScenes JSON tables to planning samples"),
+    ("data", "drivelm"): ("data.drivelm", "main", "convert DriveLM-nuScenes QA to planning samples"),
     ("score",): ("rewards.cli", "main", "score predictions: L2, collision and rewards"),
     ("train", "sft"): ("drive_r1.recipes.sft", "main", "supervised fine-tuning from a TOML config"),
     ("train", "grpo"): ("drive_r1.recipes.grpo", "main", "GRPO from a TOML config"),
