@@ -1,0 +1,151 @@
+"""Checkpoint directories: `config.json` + `model.safetensors` (or a sharded index) + `tokenizer.json`.
+
+Three layouts load:
+  * this project's (`"architecture": "DriveR1VLM"`), keys as in `VLM.state_dict()`;
+  * an HF `Qwen2ForCausalLM` directory, as a text-only VLM (file keys gain the `language_model.` prefix);
+  * a released InternVL2 `InternVLChatModel` with a Qwen2 LM (InternVL2-1B), keys as-is.
+The model is built on the meta device and the tensors are assigned with a strict key check. Nothing is pickled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from .intern_vit import InternViTConfig
+from .model import ARCHITECTURE, VLM, VLMConfig
+from .qwen2 import Qwen2Config
+from .tokenizer import IM_END, IMG_CONTEXT, PAD, Tokenizer
+
+WEIGHTS, INDEX, CONFIG, TOKENIZER = "model.safetensors", "model.safetensors.index.json", "config.json", "tokenizer.json"
+
+
+def read_config(path: Path) -> tuple[VLMConfig, str]:
+    """config.json -> (config, key prefix to add to the file's tensor names)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no config.json")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: invalid JSON ({e})") from None
+    arch = raw.get("architecture") or (raw.get("architectures") or [None])[0]
+    if arch == ARCHITECTURE:
+        return VLMConfig.from_dict(raw), ""
+    if arch == "Qwen2ForCausalLM":
+        return VLMConfig(lm=Qwen2Config.from_hf(raw)), "language_model."
+    if arch == "InternVLChatModel":
+        llm = raw.get("llm_config", {})
+        llm_arch = (llm.get("architectures") or [None])[0]
+        if llm_arch != "Qwen2ForCausalLM":
+            raise ValueError(f"{path}: InternVL with LM {llm_arch!r} is not supported (only Qwen2ForCausalLM)")
+        if raw.get("ps_version", "v2") != "v2":
+            raise ValueError(f"{path}: ps_version {raw['ps_version']!r} is not supported (only v2)")
+        if raw.get("select_layer", -1) != -1:
+            raise ValueError(f"{path}: select_layer {raw['select_layer']} is not supported (only -1)")
+        vision = InternViTConfig.from_internvl(raw.get("vision_config", {}))
+        return VLMConfig(lm=Qwen2Config.from_hf(llm), vision=vision, downsample_ratio=raw.get("downsample_ratio", 0.5)), ""
+    raise ValueError(
+        f"{path}: unknown architecture {arch!r}; expected {ARCHITECTURE!r}, 'Qwen2ForCausalLM' or 'InternVLChatModel'"
+    )
+
+
+def _read_tensors(d: Path) -> dict[str, torch.Tensor]:
+    if (d / WEIGHTS).is_file():
+        files = [d / WEIGHTS]
+    elif (d / INDEX).is_file():
+        weight_map = json.loads((d / INDEX).read_text()).get("weight_map", {})
+        files = [d / f for f in sorted(set(weight_map.values()))]
+    else:
+        raise FileNotFoundError(f"{d}: no {WEIGHTS} (or {INDEX})")
+    out: dict[str, torch.Tensor] = {}
+    for f in files:
+        with safe_open(str(f), framework="pt") as fh:
+            for k in fh.keys():
+                out[k] = fh.get_tensor(k)
+    return out
+
+
+def _list_keys(keys: set[str], limit: int = 8) -> str:
+    s = sorted(keys)
+    return ", ".join(s[:limit]) + (f" ... (+{len(s) - limit} more)" if len(s) > limit else "")
+
+
+def load_model(path: str | os.PathLike, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu") -> VLM:
+    """Build on meta, read safetensors, assign with a strict key check (tied heads may be absent from the file)."""
+    d = Path(path)
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: no such checkpoint directory")
+    cfg, prefix = read_config(d / CONFIG)
+    with torch.device("meta"):
+        model = VLM(cfg)
+    state = {prefix + k: v for k, v in _read_tensors(d).items()}
+    head = "language_model.lm_head.weight"
+    expected = set(model.state_dict().keys())
+    if cfg.lm.tie_word_embeddings:
+        expected.discard(head)
+        state.pop(head, None)  # some writers store the tied copy too
+    missing, unexpected = expected - state.keys(), state.keys() - expected
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"missing tensors: {_list_keys(missing)}")
+        if unexpected:
+            parts.append(f"unexpected tensors: {_list_keys(unexpected)}")
+        raise ValueError(f"{d}: weights do not match the config: " + "; ".join(parts))
+    ref = model.state_dict()
+    for k, v in state.items():
+        if tuple(v.shape) != tuple(ref[k].shape):
+            raise ValueError(f"{d}: tensor {k} has shape {tuple(v.shape)}, the config needs {tuple(ref[k].shape)}")
+    state = {k: v.to(device=device, dtype=dtype) for k, v in state.items()}
+    model.load_state_dict(state, strict=False, assign=True)
+    model.language_model.tie_weights()
+    return model
+
+
+def load_pretrained(path: str | os.PathLike, dtype: torch.dtype = torch.float32, device="cpu") -> tuple[VLM, Tokenizer]:
+    """(model, tokenizer) from a checkpoint directory; fills the model's special-token ids from the tokenizer."""
+    d = Path(path)
+    model = load_model(d, dtype, device)
+    tok = Tokenizer.from_file(d / TOKENIZER)
+    cfg = model.cfg
+    if tok.vocab_size > cfg.lm.vocab_size:
+        raise ValueError(f"{d / TOKENIZER}: {tok.vocab_size} tokens but the model has {cfg.lm.vocab_size} embeddings")
+    if cfg.img_context_token_id < 0:
+        cfg.img_context_token_id = tok.token_id(IMG_CONTEXT)
+    if not cfg.stop_token_ids:
+        cfg.stop_token_ids = (tok.token_id(IM_END), tok.token_id(PAD))
+    cfg.pad_token_id = tok.pad_id
+    return model, tok
+
+
+def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike) -> None:
+    """Write config.json, model.safetensors and tokenizer.json into a temp dir, then rename it into place."""
+    d = Path(path)
+    d.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".tmp-"))
+    try:
+        state = model.state_dict()
+        if model.cfg.lm.tie_word_embeddings:
+            state.pop("language_model.lm_head.weight")  # safetensors refuses shared storage
+        save_file({k: v.detach().contiguous().cpu() for k, v in state.items()}, str(tmp / WEIGHTS))
+        config: dict[str, Any] = model.cfg.to_dict()
+        (tmp / CONFIG).write_text(json.dumps(config, indent=2) + "\n")
+        tok.save(tmp / TOKENIZER)
+        old = None
+        if d.exists():
+            old = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".old-"))
+            os.replace(d, old / d.name)
+        os.replace(tmp, d)
+        if old is not None:
+            shutil.rmtree(old)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)

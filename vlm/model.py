@@ -1,0 +1,274 @@
+"""The InternVL-style VLM: `vision_model` (InternViT) -> pixel shuffle -> `mlp1` -> `language_model` (Qwen2).
+
+Children and their keys equal the released InternVL2 checkpoints, so those load with a strict key check. With
+`vision=None` it is a text-only LM (an HF Qwen2 directory loads this way).
+
+The VLM implements the `grpo_core.policy.Policy` protocol structurally: prepare / generate / completion_hidden /
+output_embedding (+ set_gradient_checkpointing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import einops
+import torch
+from torch import nn
+
+from . import sampler
+from .intern_vit import InternVisionModel, InternViTConfig
+from .qwen2 import Qwen2Config, Qwen2ForCausalLM
+
+
+@dataclass
+class VLMConfig:
+    lm: Qwen2Config = field(default_factory=Qwen2Config)
+    vision: InternViTConfig | None = None  # None = text-only LM
+    downsample_ratio: float = 0.5  # pixel shuffle: each 2x2 patch block becomes one LM token
+    img_context_token_id: int = -1  # the <IMG_CONTEXT> id whose embeddings are replaced by image features
+    pad_token_id: int = 0
+    stop_token_ids: tuple[int, ...] = ()  # default stop tokens (e.g. <|im_end|>, <|endoftext|>)
+
+    @property
+    def image_tokens_per_image(self) -> int:
+        """LM tokens per image at the native image size: (image_size / patch / 2)^2 after pixel shuffle."""
+        if self.vision is None:
+            return 0
+        side = int(self.vision.grid * self.downsample_ratio)
+        return side * side
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "architecture": ARCHITECTURE,
+            "lm": self.lm.to_dict(),
+            "vision": None if self.vision is None else self.vision.to_dict(),
+            "downsample_ratio": self.downsample_ratio,
+            "img_context_token_id": self.img_context_token_id,
+            "pad_token_id": self.pad_token_id,
+            "stop_token_ids": list(self.stop_token_ids),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> VLMConfig:
+        try:
+            return cls(
+                lm=Qwen2Config(**d["lm"]),
+                vision=None if d.get("vision") is None else InternViTConfig(**d["vision"]),
+                downsample_ratio=d.get("downsample_ratio", 0.5),
+                img_context_token_id=d.get("img_context_token_id", -1),
+                pad_token_id=d.get("pad_token_id", 0),
+                stop_token_ids=tuple(d.get("stop_token_ids", ())),
+            )
+        except TypeError as e:  # an unknown field name inside lm / vision
+            raise ValueError(f"config.json: {e}") from None
+
+
+ARCHITECTURE = "DriveR1VLM"
+
+
+def preset(name: str, vocab_size: int | None = None, image_size: int | None = None, text_only: bool = False) -> VLMConfig:
+    """Named sizes. `micro`: for tests, a forward well under a second on CPU. `small`: the CPU demo (LM hidden 512,
+    8 layers, vocab 2048 -- the size of the speed anchor in REFERENCE.md section 6)."""
+    if name == "micro":
+        lm = Qwen2Config(vocab_size=512, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=1024)
+        vit = InternViTConfig(image_size=56, patch_size=14, hidden_size=32, num_hidden_layers=2,
+                              num_attention_heads=2, intermediate_size=64)
+    elif name == "small":
+        lm = Qwen2Config(vocab_size=2048, hidden_size=512, intermediate_size=1408, num_hidden_layers=8,
+                         num_attention_heads=8, num_key_value_heads=2, max_position_embeddings=4096)
+        vit = InternViTConfig(image_size=112, patch_size=14, hidden_size=192, num_hidden_layers=4,
+                              num_attention_heads=3, intermediate_size=768)
+    else:
+        raise ValueError(f"unknown preset {name!r}; choose 'micro' or 'small'")
+    if vocab_size is not None:
+        lm.vocab_size = vocab_size
+    if image_size is not None:
+        vit = InternViTConfig(**{**vit.to_dict(), "image_size": image_size})
+    return VLMConfig(lm=lm, vision=None if text_only else vit)
+
+
+def pixel_shuffle(x: torch.Tensor, ratio: float = 0.5) -> torch.Tensor:
+    """InternVL ps_version v2 at ratio 0.5: [N, h, w, C] -> [N, h/2, w/2, 4C], token (i, j) holding the channels
+    [x(2i,2j), x(2i,2j+1), x(2i+1,2j), x(2i+1,2j+1)] (the order the released projector weights expect)."""
+    if ratio != 0.5:
+        raise ValueError(f"only downsample_ratio 0.5 is supported (got {ratio})")
+    if x.shape[1] % 2 or x.shape[2] % 2:
+        raise ValueError(f"pixel shuffle needs an even patch grid, got {x.shape[1]}x{x.shape[2]}")
+    return einops.rearrange(x, "n (i m) (j k) c -> n i j (m k c)", m=2, k=2)
+
+
+def splice_image_embeds(embeds: torch.Tensor, image_mask: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    """Replace the embeddings at image-context positions by image features, in order.
+
+    embeds [B, T, H]; image_mask [B, T] bool; features [N, H] (all images of the batch, row-major order).
+    """
+    n_tokens = int(image_mask.sum())
+    if n_tokens != features.shape[0]:
+        raise ValueError(
+            f"the prompts hold {n_tokens} image-context tokens but the images give {features.shape[0]} features"
+        )
+    if n_tokens == 0:
+        return embeds
+    return embeds.masked_scatter(image_mask[..., None], features.to(embeds.dtype))
+
+
+@dataclass
+class VLMPrompt:
+    input_ids: list[int]
+    pixel_values: torch.Tensor | None = None  # [n_images, 3, H, W], normalised; None = text-only
+
+
+@dataclass
+class VLMContext:
+    """What `prepare` computed once for a batch of prompts."""
+
+    input_ids: list[torch.Tensor]  # per prompt [L_p] long
+    pixel_values: list[torch.Tensor | None]  # per prompt, kept to recompute features when the ViT trains
+    vit_features: list[torch.Tensor | None]  # per prompt [n_images, tokens, 4C] (before mlp1), no grad
+    lengths: torch.Tensor  # [P] long
+
+
+class VLM(nn.Module):
+    def __init__(self, cfg: VLMConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        if cfg.vision is not None:
+            vc = 4 * cfg.vision.hidden_size  # channels after pixel shuffle
+            h = cfg.lm.hidden_size
+            self.vision_model = InternVisionModel(cfg.vision)
+            self.mlp1 = nn.Sequential(nn.LayerNorm(vc, eps=1e-5), nn.Linear(vc, h), nn.GELU(), nn.Linear(h, h))
+        else:
+            self.vision_model = None
+            self.mlp1 = None
+        self.language_model = Qwen2ForCausalLM(cfg.lm)
+
+    def init_weights(self, std: float = 0.02, generator: torch.Generator | None = None) -> VLM:
+        """Random init as HF does for Qwen2 (normal(0, std) matrices, zero biases, unit norms), for fresh models."""
+        for m in self.modules():
+            if isinstance(m, (nn.Linear, nn.Embedding, nn.Conv2d)):
+                nn.init.normal_(m.weight, 0.0, std, generator=generator)
+                if getattr(m, "bias", None) is not None:
+                    nn.init.zeros_(m.bias)
+        if self.vision_model is not None:
+            emb = self.vision_model.embeddings
+            nn.init.normal_(emb.class_embedding, 0.0, std, generator=generator)
+            nn.init.normal_(emb.position_embedding, 0.0, std, generator=generator)
+        return self
+
+    # ---- building blocks -------------------------------------------------------------------------------------
+    def vit_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """[N, 3, H, W] -> [N, tokens, 4C]: last ViT layer, CLS dropped, pixel-shuffled."""
+        if self.vision_model is None:
+            raise ValueError("this model has no vision encoder (text-only), but images were given")
+        x = self.vision_model(pixel_values)[:, 1:]  # [N, h*w, C]
+        side = int(round(x.shape[1] ** 0.5))
+        if side * side != x.shape[1]:
+            raise ValueError(f"images must be square; got {pixel_values.shape[-2]}x{pixel_values.shape[-1]}")
+        x = pixel_shuffle(x.reshape(x.shape[0], side, side, -1), self.cfg.downsample_ratio)
+        return x.flatten(1, 2)
+
+    def vision_frozen(self) -> bool:
+        return self.vision_model is None or not any(p.requires_grad for p in self.vision_model.parameters())
+
+    def embed(self, input_ids: torch.Tensor, valid: torch.Tensor, vit_feats: torch.Tensor | None) -> torch.Tensor:
+        """Token embeddings [B, T, H] with projected image features spliced at <IMG_CONTEXT> positions.
+
+        vit_feats: [N_images, tokens, 4C] for all images of the batch in order, or None.
+        """
+        embeds = self.language_model.model.embed_tokens(input_ids)
+        image_mask = (input_ids == self.cfg.img_context_token_id) & valid
+        if vit_feats is None:
+            feats = embeds.new_zeros(0, embeds.shape[-1])
+        else:
+            feats = self.mlp1(vit_feats.to(embeds.dtype)).flatten(0, 1)
+        return splice_image_embeds(embeds, image_mask, feats)
+
+    def forward(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None, pixel_values: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Plain full-sequence forward -> logits [B, T, V]. Padding on either side; attention_mask [B, T] 1 = real."""
+        return self.language_model.lm_head(self.hidden_states(input_ids, attention_mask, pixel_values))
+
+    def hidden_states(self, input_ids, attention_mask=None, pixel_values=None) -> torch.Tensor:
+        valid = torch.ones_like(input_ids, dtype=torch.bool) if attention_mask is None else attention_mask.bool()
+        feats = None if pixel_values is None else self.vit_features(pixel_values)
+        embeds = self.embed(input_ids, valid, feats)
+        hidden, _ = self.language_model.model(embeds, sampler.left_padded_positions(valid), valid)
+        return hidden
+
+    # ---- Policy protocol -------------------------------------------------------------------------------------
+    def prepare(self, prompts: Sequence[VLMPrompt]) -> VLMContext:
+        """Token ids to tensors and the vision encoder run once per prompt (all images in one batch)."""
+        if len(prompts) == 0:
+            raise ValueError("prepare() needs at least one prompt")
+        dev = self.language_model.lm_head.weight.device
+        ids = [torch.as_tensor(p.input_ids, dtype=torch.long, device=dev) for p in prompts]
+        pix = [None if p.pixel_values is None else p.pixel_values.to(dev) for p in prompts]
+        feats: list[torch.Tensor | None] = [None] * len(prompts)
+        with_images = [i for i, x in enumerate(pix) if x is not None and x.shape[0] > 0]
+        if with_images:
+            with torch.no_grad():
+                all_feats = self.vit_features(torch.cat([pix[i] for i in with_images]))
+            chunks = all_feats.split([pix[i].shape[0] for i in with_images])
+            for i, f in zip(with_images, chunks):
+                feats[i] = f
+        lengths = torch.tensor([len(x) for x in ids], dtype=torch.long, device=dev)
+        return VLMContext(ids, pix, feats, lengths)
+
+    def _prompt_batch(self, ctx: VLMContext, index: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Left-padded embeddings [P, L, H] and valid mask [P, L] for the prompts `index` of ctx."""
+        ids, valid = sampler.left_pad([ctx.input_ids[i] for i in index], self.cfg.pad_token_id)
+        recompute = torch.is_grad_enabled() and not self.vision_frozen()
+        feats = []
+        for i in index:
+            if ctx.vit_features[i] is None:
+                continue
+            feats.append(self.vit_features(ctx.pixel_values[i]) if recompute else ctx.vit_features[i])
+        return self.embed(ids, valid, torch.cat(feats) if feats else None), valid
+
+    def generate(
+        self,
+        ctx: VLMContext,
+        group_size: int,
+        params: Any,
+        generator: torch.Generator | None = None,
+        stop_sequences: Sequence[Sequence[int]] = (),
+    ) -> sampler.Completions:
+        """`group_size` completions per prompt; row p*G+g belongs to prompt p. Each prompt is prefilled once."""
+        with torch.no_grad():
+            embeds, valid = self._prompt_batch(ctx, list(range(len(ctx.input_ids))))
+            return sampler.generate(
+                self.language_model, embeds, valid, group_size, params, generator, self.cfg.pad_token_id, stop_sequences
+            )
+
+    def completion_hidden(
+        self, ctx: VLMContext, prompt_index: torch.Tensor, completion_ids: torch.Tensor, completion_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """Final hidden states [B, Tc, H] that predict each completion token (prompt's last token, then completion
+        tokens 0 .. Tc-2). Each distinct prompt's prefix is computed once, its K/V expanded to the rows, then the
+        completion tokens attend to prefix + causal. Grad flows when enabled. completion_mask must be a prefix mask
+        (True then False), as the sampler returns it."""
+        uniq, rows = torch.unique(prompt_index, return_inverse=True)
+        embeds, valid = self._prompt_batch(ctx, uniq.tolist())
+        lm = self.language_model.model
+        prefix_h, kvs = lm(embeds, sampler.left_padded_positions(valid), valid)
+        first = prefix_h[:, -1].index_select(0, rows)[:, None]  # [B, 1, H]
+        tc = completion_ids.shape[1]
+        if tc <= 1:
+            return first[:, :tc]
+        kv_rows = [(k.index_select(0, rows), v.index_select(0, rows)) for k, v in kvs]
+        x = lm.embed_tokens(completion_ids[:, :-1])  # [B, Tc-1, H]
+        pos = valid.sum(-1).index_select(0, rows)[:, None] + torch.arange(tc - 1, device=x.device)
+        key_valid = torch.cat((valid.index_select(0, rows), completion_mask[:, :-1].bool()), dim=1)
+        rest, _ = lm(x, pos, key_valid, kv_rows, valid.shape[1])
+        return torch.cat((first, rest), dim=1)
+
+    def output_embedding(self) -> torch.Tensor:
+        return self.language_model.lm_head.weight
+
+    def set_gradient_checkpointing(self, enabled: bool) -> None:
+        self.language_model.model.gradient_checkpointing = enabled
+        if self.vision_model is not None:
+            self.vision_model.encoder.gradient_checkpointing = enabled

@@ -1,0 +1,238 @@
+"""Qwen2-style decoder LM. Module names equal the HF `Qwen2ForCausalLM` checkpoint keys.
+
+RMSNorm, RoPE (theta configurable), grouped-query attention through SDPA, SwiGLU MLP, optional q/k/v bias,
+tied or untied head. One forward serves three callers:
+  * a plain full-sequence forward (`kv=None`);
+  * decoding into a preallocated cache (`kv=StaticKV`, written in place at `cache_pos`, no grad);
+  * continuing after a computed prefix (`kv=list of (k, v)`; concatenation, so grad flows into the prefix).
+Rows may have different lengths: the caller passes per-row `positions` and a boolean `key_valid` over the keys.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+
+@dataclass
+class Qwen2Config:
+    vocab_size: int = 2048  # rows of embed_tokens and lm_head
+    hidden_size: int = 512
+    intermediate_size: int = 1408  # SwiGLU width
+    num_hidden_layers: int = 8
+    num_attention_heads: int = 8
+    num_key_value_heads: int = 2  # GQA: each kv head serves heads / kv_heads query heads
+    head_dim: int = 0  # 0 = hidden_size // num_attention_heads
+    rope_theta: float = 1e6
+    rms_norm_eps: float = 1e-6
+    max_position_embeddings: int = 4096  # the context; prompts + completions must fit
+    qkv_bias: bool = True  # Qwen2 has bias on q/k/v, none on o
+    tie_word_embeddings: bool = False
+
+    def __post_init__(self) -> None:
+        if self.head_dim == 0:
+            self.head_dim = self.hidden_size // self.num_attention_heads
+        if self.num_attention_heads % self.num_key_value_heads:
+            raise ValueError(
+                f"num_attention_heads {self.num_attention_heads} is not a multiple of "
+                f"num_key_value_heads {self.num_key_value_heads}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_hf(cls, cfg: dict[str, Any]) -> Qwen2Config:
+        """From an HF Qwen2 config.json (transformers 4.x keeps rope_theta at top level, 5.x in rope_parameters)."""
+        rope = cfg.get("rope_parameters") or {}
+        if (rope.get("rope_type") or "default") != "default" or cfg.get("rope_scaling"):
+            raise ValueError(f"config.json: rope scaling {rope or cfg.get('rope_scaling')} is not supported")
+        if cfg.get("use_sliding_window"):
+            raise ValueError("config.json: use_sliding_window=true is not supported")
+        theta = rope.get("rope_theta", cfg.get("rope_theta", 10000.0))
+        try:
+            return cls(
+                vocab_size=cfg["vocab_size"],
+                hidden_size=cfg["hidden_size"],
+                intermediate_size=cfg["intermediate_size"],
+                num_hidden_layers=cfg["num_hidden_layers"],
+                num_attention_heads=cfg["num_attention_heads"],
+                num_key_value_heads=cfg.get("num_key_value_heads", cfg["num_attention_heads"]),
+                head_dim=cfg.get("head_dim") or 0,
+                rope_theta=float(theta),
+                rms_norm_eps=cfg.get("rms_norm_eps", 1e-6),
+                max_position_embeddings=cfg.get("max_position_embeddings", 32768),
+                qkv_bias=True,
+                tie_word_embeddings=cfg.get("tie_word_embeddings", False),
+            )
+        except KeyError as e:
+            raise ValueError(f"config.json: missing key {e} for a Qwen2 model") from None
+
+
+@dataclass
+class StaticKV:
+    """Preallocated cache, one (k, v) pair per layer, each [B, Hkv, Tmax, D]; written in place."""
+
+    k: list[torch.Tensor] = field(default_factory=list)
+    v: list[torch.Tensor] = field(default_factory=list)
+
+    @classmethod
+    def empty(cls, cfg: Qwen2Config, batch: int, max_len: int, device, dtype) -> StaticKV:
+        shape = (batch, cfg.num_key_value_heads, max_len, cfg.head_dim)
+        n = cfg.num_hidden_layers
+        return cls(
+            [torch.zeros(shape, device=device, dtype=dtype) for _ in range(n)],
+            [torch.zeros(shape, device=device, dtype=dtype) for _ in range(n)],
+        )
+
+    def index_rows(self, rows: torch.Tensor) -> StaticKV:
+        return StaticKV([k.index_select(0, rows) for k in self.k], [v.index_select(0, rows) for v in self.v])
+
+
+class RMSNorm(nn.Module):
+    def __init__(self, dim: int, eps: float) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # Normalise in fp32 like HF, so bf16 runs match its rounding.
+        xf = x.float()
+        xf = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)
+        return self.weight * xf.to(x.dtype)
+
+
+def rope_cos_sin(positions: torch.Tensor, head_dim: int, theta: float, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """positions [B, T] -> cos, sin [B, 1, T, D], computed in fp32 (as HF does) and cast to `dtype`."""
+    inv_freq = 1.0 / (theta ** (torch.arange(0, head_dim, 2, dtype=torch.float, device=positions.device) / head_dim))
+    freqs = positions[..., None].float() * inv_freq  # [B, T, D/2]
+    emb = torch.cat((freqs, freqs), dim=-1)[:, None]  # [B, 1, T, D]
+    return emb.cos().to(dtype), emb.sin().to(dtype)
+
+
+def _rotate_half(x: torch.Tensor) -> torch.Tensor:
+    x1, x2 = x.chunk(2, dim=-1)
+    return torch.cat((-x2, x1), dim=-1)
+
+
+def attention_mask(key_valid: torch.Tensor, q_pos: torch.Tensor) -> torch.Tensor:
+    """Boolean SDPA mask [B, 1, Tq, Tk]: key slot s is visible to the query in slot q_pos[t] if s <= q_pos[t]
+    and the slot holds a real token. A query on a padding slot still sees itself, so no row is all -inf.
+
+    key_valid: [B, Tk] bool; q_pos: [Tq] long, the cache slot of each query.
+    """
+    slots = torch.arange(key_valid.shape[1], device=key_valid.device)
+    causal = slots[None, :] <= q_pos[:, None]  # [Tq, Tk]
+    own = slots[None, :] == q_pos[:, None]
+    return ((causal[None] & key_valid[:, None, :]) | own[None])[:, None]
+
+
+class Qwen2Attention(nn.Module):
+    def __init__(self, cfg: Qwen2Config) -> None:
+        super().__init__()
+        self.n_heads, self.n_kv, self.head_dim = cfg.num_attention_heads, cfg.num_key_value_heads, cfg.head_dim
+        self.q_proj = nn.Linear(cfg.hidden_size, self.n_heads * self.head_dim, bias=cfg.qkv_bias)
+        self.k_proj = nn.Linear(cfg.hidden_size, self.n_kv * self.head_dim, bias=cfg.qkv_bias)
+        self.v_proj = nn.Linear(cfg.hidden_size, self.n_kv * self.head_dim, bias=cfg.qkv_bias)
+        self.o_proj = nn.Linear(self.n_heads * self.head_dim, cfg.hidden_size, bias=False)
+
+    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int):
+        b, t, _ = x.shape
+        q = self.q_proj(x).view(b, t, self.n_heads, self.head_dim).transpose(1, 2)  # [B, Hq, T, D]
+        k = self.k_proj(x).view(b, t, self.n_kv, self.head_dim).transpose(1, 2)  # [B, Hkv, T, D]
+        v = self.v_proj(x).view(b, t, self.n_kv, self.head_dim).transpose(1, 2)
+        q = q * cos + _rotate_half(q) * sin
+        k = k * cos + _rotate_half(k) * sin
+        if isinstance(kv, StaticKV):
+            kv.k[layer][:, :, cache_pos : cache_pos + t] = k
+            kv.v[layer][:, :, cache_pos : cache_pos + t] = v
+            k, v = kv.k[layer][:, :, : cache_pos + t], kv.v[layer][:, :, : cache_pos + t]
+        elif kv is not None:
+            pk, pv = kv[layer]
+            k, v = torch.cat((pk, k), dim=2), torch.cat((pv, v), dim=2)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=self.n_heads != self.n_kv)
+        return self.o_proj(out.transpose(1, 2).reshape(b, t, -1)), k, v
+
+
+class Qwen2MLP(nn.Module):
+    def __init__(self, cfg: Qwen2Config) -> None:
+        super().__init__()
+        self.gate_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
+        self.up_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
+        self.down_proj = nn.Linear(cfg.intermediate_size, cfg.hidden_size, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+class Qwen2DecoderLayer(nn.Module):
+    def __init__(self, cfg: Qwen2Config) -> None:
+        super().__init__()
+        self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.self_attn = Qwen2Attention(cfg)
+        self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.mlp = Qwen2MLP(cfg)
+
+    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int):
+        a, k, v = self.self_attn(self.input_layernorm(x), cos, sin, mask, kv, layer, cache_pos)
+        x = x + a
+        x = x + self.mlp(self.post_attention_layernorm(x))
+        return x, k, v
+
+
+class Qwen2Model(nn.Module):
+    def __init__(self, cfg: Qwen2Config) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.hidden_size)
+        self.layers = nn.ModuleList(Qwen2DecoderLayer(cfg) for _ in range(cfg.num_hidden_layers))
+        self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.gradient_checkpointing = False
+
+    def forward(
+        self,
+        embeds: torch.Tensor,
+        positions: torch.Tensor,
+        key_valid: torch.Tensor,
+        kv: StaticKV | list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+        cache_pos: int = 0,
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """embeds [B, T, H]; positions [B, T] (RoPE position of each row's token); key_valid [B, Tk] over all key
+        slots seen by this call (cache/prefix slots, then these T). Queries occupy slots cache_pos .. cache_pos+T-1
+        (with a prefix list, cache_pos must equal the prefix length).
+
+        Returns the final-normed hidden states [B, T, H] and each layer's full (k, v) [B, Hkv, Tk, D].
+        """
+        t = embeds.shape[1]
+        if key_valid.shape[1] != cache_pos + t:
+            raise ValueError(f"key_valid covers {key_valid.shape[1]} slots, expected cache_pos+T = {cache_pos + t}")
+        cos, sin = rope_cos_sin(positions, self.cfg.head_dim, self.cfg.rope_theta, embeds.dtype)
+        mask = attention_mask(key_valid, torch.arange(cache_pos, cache_pos + t, device=embeds.device))
+        x, kvs = embeds, []
+        use_ckpt = self.gradient_checkpointing and torch.is_grad_enabled() and not isinstance(kv, StaticKV)
+        for i, layer in enumerate(self.layers):
+            if use_ckpt:
+                x, k, v = checkpoint(layer, x, cos, sin, mask, kv, i, cache_pos, use_reentrant=False)
+            else:
+                x, k, v = layer(x, cos, sin, mask, kv, i, cache_pos)
+            kvs.append((k, v))
+        return self.norm(x), kvs
+
+
+class Qwen2ForCausalLM(nn.Module):
+    def __init__(self, cfg: Qwen2Config) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.model = Qwen2Model(cfg)
+        self.lm_head = nn.Linear(cfg.hidden_size, cfg.vocab_size, bias=False)
+        if cfg.tie_word_embeddings:
+            self.lm_head.weight = self.model.embed_tokens.weight
+
+    def tie_weights(self) -> None:
+        if self.cfg.tie_word_embeddings:
+            self.lm_head.weight = self.model.embed_tokens.weight

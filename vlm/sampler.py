@@ -1,0 +1,195 @@
+"""Batched autoregressive sampling over a preallocated KV cache, with GRPO-group prefix sharing.
+
+Each prompt is prefilled once; its cache rows are then copied into the G rows of its group (row p*G+g belongs to
+prompt p) and all rows decode together. Prompts are left-padded to one length L, so every row writes the same
+cache slot L+t at step t (one slice assignment per layer, no per-row scatter); RoPE positions and the key mask are
+per row. The per-step Python work is a fixed number of tensor ops, independent of the batch size.
+
+`SamplingParams` / `Completions` have the same fields as `grpo_core.policy`'s (vlm does not import grpo_core);
+any object with those attributes is accepted as params.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import torch
+
+from .qwen2 import Qwen2ForCausalLM, StaticKV
+
+
+@dataclass
+class SamplingParams:
+    max_new_tokens: int = 256
+    temperature: float = 0.9
+    top_p: float = 1.0
+    top_k: int = 0  # 0 = off
+    greedy: bool = False
+    stop_token_ids: tuple[int, ...] = ()  # generation of a row ends on the first one (it is kept in the output)
+
+
+@dataclass
+class Completions:
+    ids: torch.Tensor  # [B, Tc] long; positions after the end hold the pad id
+    mask: torch.Tensor  # [B, Tc] bool; True on generated tokens, the stop token included
+    logprobs: torch.Tensor  # [B, Tc] float32; log softmax(logits / temperature) of each token, 0 on pad
+    lengths: torch.Tensor  # [B] long
+    finished: torch.Tensor  # [B] bool; True = 'stop' (stop token or sequence), False = 'length'
+
+
+def sampling_temperature(params: Any) -> float:
+    """The temperature whose softmax the returned log-probs use: 1 for greedy, else params.temperature.
+
+    Log-probs are taken before top-k/top-p truncation, the way a trainer recomputes them from logits / T
+    (TRL does the same); with top_p=1 and top_k=0 this is exactly the sampling distribution.
+    """
+    if params.greedy:
+        return 1.0
+    if params.temperature <= 0:
+        raise ValueError(f"temperature must be > 0 when sampling (got {params.temperature}); use greedy instead")
+    return float(params.temperature)
+
+
+def filter_logits(scaled: torch.Tensor, top_k: int, top_p: float) -> torch.Tensor:
+    """Top-k then top-p (nucleus) filtering of [B, V] logits; removed entries become -inf.
+
+    Top-p keeps the smallest prefix of the descending-sorted distribution whose mass reaches top_p (the first
+    token always stays). The sort runs only when top_p < 1.
+    """
+    if top_k > 0 and top_k < scaled.shape[-1]:
+        kth = torch.topk(scaled, top_k, dim=-1).values[:, -1:]
+        scaled = scaled.masked_fill(scaled < kth, float("-inf"))
+    if top_p < 1.0:
+        sorted_logits, order = torch.sort(scaled, dim=-1, descending=True)
+        probs = sorted_logits.softmax(-1)
+        mass_before = probs.cumsum(-1) - probs  # [B, V] mass of strictly better tokens
+        drop_sorted = mass_before >= top_p
+        drop = torch.zeros_like(drop_sorted).scatter(-1, order, drop_sorted)
+        scaled = scaled.masked_fill(drop, float("-inf"))
+    return scaled
+
+
+def sample_tokens(
+    logits: torch.Tensor, params: Any, generator: torch.Generator | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """logits [B, V] -> (token [B] long, its log-prob [B] float32 under softmax(logits / T))."""
+    temp = sampling_temperature(params)
+    scaled = logits.float() / temp
+    logp_all = torch.log_softmax(scaled, dim=-1)
+    if params.greedy:
+        tok = scaled.argmax(-1)
+    else:
+        probs = filter_logits(scaled, params.top_k, params.top_p).softmax(-1)
+        tok = torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+    return tok, logp_all.gather(-1, tok[:, None]).squeeze(-1)
+
+
+def left_pad(seqs: Sequence[torch.Tensor], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """1-D long tensors -> (ids [P, L] left-padded with `pad`, valid [P, L] bool)."""
+    lengths = [int(s.shape[0]) for s in seqs]
+    if min(lengths) == 0:
+        raise ValueError("an empty prompt cannot be continued")
+    length = max(lengths)
+    ids = torch.full((len(seqs), length), pad, dtype=torch.long, device=seqs[0].device)
+    valid = torch.zeros((len(seqs), length), dtype=torch.bool, device=seqs[0].device)
+    for p, s in enumerate(seqs):  # one copy per prompt, not per token
+        ids[p, length - lengths[p] :] = s
+        valid[p, length - lengths[p] :] = True
+    return ids, valid
+
+
+def left_padded_positions(valid: torch.Tensor) -> torch.Tensor:
+    """valid [B, T] bool -> RoPE positions [B, T]: 0 at each row's first real token (pads get 0 too)."""
+    return (valid.long().cumsum(-1) - 1).clamp(min=0)
+
+
+def _stop_hits(out: torch.Tensor, t: int, stop_sequences: Sequence[torch.Tensor]) -> torch.Tensor | None:
+    """Rows whose last generated tokens (out[:, :t+1]) end with one of the multi-token stop sequences."""
+    hit = None
+    for seq in stop_sequences:
+        k = seq.shape[0]
+        if t + 1 < k:
+            continue
+        h = (out[:, t + 1 - k : t + 1] == seq).all(-1)
+        hit = h if hit is None else hit | h
+    return hit
+
+
+@torch.no_grad()
+def generate(
+    lm: Qwen2ForCausalLM,
+    embeds: torch.Tensor,
+    valid: torch.Tensor,
+    group_size: int,
+    params: Any,
+    generator: torch.Generator | None = None,
+    pad_id: int = 0,
+    stop_sequences: Sequence[Sequence[int]] = (),
+) -> Completions:
+    """Sample `group_size` completions for each of P left-padded prompts.
+
+    embeds [P, L, H]: prompt input embeddings (image features already spliced); valid [P, L] bool.
+    stop_sequences: multi-token stop strings as token ids (single tokens belong in params.stop_token_ids).
+    """
+    cfg = lm.cfg
+    n_prompts, length, _ = embeds.shape
+    new = int(params.max_new_tokens)
+    if new < 1:
+        raise ValueError(f"max_new_tokens must be >= 1 (got {new})")
+    prompt_len = valid.sum(-1)  # [P]
+    longest = int(prompt_len.max())
+    if longest + new > cfg.max_position_embeddings:
+        raise ValueError(
+            f"prompt of {longest} tokens + max_new_tokens {new} exceeds the context of "
+            f"{cfg.max_position_embeddings} tokens"
+        )
+    dev, g = embeds.device, group_size
+    batch = n_prompts * g
+
+    # Prefill: one forward per distinct prompt, then copy each prompt's K/V into its G rows.
+    hidden, kvs = lm.model(embeds, left_padded_positions(valid), valid)
+    cache = StaticKV.empty(cfg, batch, length + new, dev, embeds.dtype)
+    for layer, (k, v) in enumerate(kvs):
+        cache.k[layer][:, :, :length] = k.repeat_interleave(g, dim=0)
+        cache.v[layer][:, :, :length] = v.repeat_interleave(g, dim=0)
+    logits = lm.lm_head(hidden[:, -1]).repeat_interleave(g, dim=0)  # [B, V]
+    del kvs, hidden
+
+    key_valid = torch.ones(batch, length + new, dtype=torch.bool, device=dev)
+    key_valid[:, :length] = valid.repeat_interleave(g, dim=0)
+    pos = prompt_len.repeat_interleave(g)  # [B] RoPE position of the next token
+    stop_ids = torch.tensor(sorted(set(params.stop_token_ids)), dtype=torch.long, device=dev)
+    stop_seqs = [torch.tensor(s, dtype=torch.long, device=dev) for s in stop_sequences if len(s) > 0]
+    out = torch.full((batch, new), pad_id, dtype=torch.long, device=dev)
+    out_logp = torch.zeros(batch, new, dtype=torch.float32, device=dev)
+    mask = torch.zeros(batch, new, dtype=torch.bool, device=dev)
+    finished = torch.zeros(batch, dtype=torch.bool, device=dev)
+    # Checking "all rows stopped" is a host sync; on an accelerator do it every few steps only.
+    check_every = 1 if dev.type == "cpu" else 8
+    steps = 0
+    for t in range(new):
+        tok, logp = sample_tokens(logits, params, generator)
+        alive = ~finished
+        out[:, t] = torch.where(alive, tok, pad_id)
+        out_logp[:, t] = torch.where(alive, logp, 0.0)
+        mask[:, t] = alive
+        stopped = torch.isin(tok, stop_ids)
+        hits = _stop_hits(out, t, stop_seqs)
+        if hits is not None:
+            stopped = stopped | hits
+        finished = finished | (alive & stopped)
+        steps = t + 1
+        if t == new - 1 or ((t + 1) % check_every == 0 and bool(finished.all())):
+            break
+        x = lm.model.embed_tokens(out[:, t : t + 1])  # [B, 1, H]
+        hidden, _ = lm.model(x, (pos + t)[:, None], key_valid[:, : length + t + 1], cache, length + t)
+        logits = lm.lm_head(hidden[:, -1])
+    mask = mask[:, :steps]
+    return Completions(
+        ids=out[:, :steps],
+        mask=mask,
+        logprobs=out_logp[:, :steps],
+        lengths=mask.sum(-1),
+        finished=finished,
+    )

@@ -1,0 +1,92 @@
+"""A thin layer over `tokenizers`: train a byte-level BPE for micro models, or load any tokenizer.json, and make
+sure the project's special tokens exist."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from tokenizers import Tokenizer as HFTokenizer
+from tokenizers import decoders, models, pre_tokenizers, trainers
+
+PAD = "<|endoftext|>"  # Qwen2's pad / end-of-text token
+IM_START, IM_END = "<|im_start|>", "<|im_end|>"
+IMG_START, IMG_END, IMG_CONTEXT = "<img>", "</img>", "<IMG_CONTEXT>"
+THINK_OPEN, THINK_CLOSE = "<think>", "</think>"
+TRAJ_OPEN, TRAJ_CLOSE = "<trajectory>", "</trajectory>"
+SPECIAL_TOKENS = (PAD, IM_START, IM_END, IMG_START, IMG_END, IMG_CONTEXT, THINK_OPEN, THINK_CLOSE, TRAJ_OPEN, TRAJ_CLOSE)
+
+
+class Tokenizer:
+    def __init__(self, tok: HFTokenizer) -> None:
+        self.tok = tok
+        missing = [t for t in SPECIAL_TOKENS if tok.token_to_id(t) is None]
+        if missing:
+            # Added tokens are matched before BPE, so "<think>" is always one id and never split.
+            tok.add_special_tokens(missing)
+        self.pad_id = self.token_id(PAD)
+        self.im_start_id, self.im_end_id = self.token_id(IM_START), self.token_id(IM_END)
+        self.img_start_id, self.img_end_id = self.token_id(IMG_START), self.token_id(IMG_END)
+        self.img_context_id = self.token_id(IMG_CONTEXT)
+
+    # ---- construction ----------------------------------------------------------------------------------------
+    @classmethod
+    def train_bpe(cls, texts: Iterable[str], vocab_size: int) -> Tokenizer:
+        """Byte-level BPE (GPT-2/Qwen2 style: every byte is a base symbol, so any text encodes)."""
+        tok = HFTokenizer(models.BPE())
+        tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+        tok.decoder = decoders.ByteLevel()
+        alphabet = pre_tokenizers.ByteLevel.alphabet()
+        if vocab_size < len(alphabet) + len(SPECIAL_TOKENS):
+            raise ValueError(f"vocab_size {vocab_size} < the {len(alphabet) + len(SPECIAL_TOKENS)} base symbols")
+        trainer = trainers.BpeTrainer(
+            vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS), initial_alphabet=alphabet, show_progress=False
+        )
+        tok.train_from_iterator(texts, trainer=trainer)
+        return cls(tok)
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike) -> Tokenizer:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no tokenizer file")
+        try:
+            return cls(HFTokenizer.from_file(str(path)))
+        except Exception as e:  # tokenizers raises its own exception type on a malformed file
+            raise ValueError(f"{path}: not a valid tokenizer.json ({e})") from None
+
+    def save(self, path: str | os.PathLike) -> None:
+        path = Path(path)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+        os.close(fd)
+        try:
+            self.tok.save(tmp)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    # ---- use ---------------------------------------------------------------------------------------------------
+    @property
+    def vocab_size(self) -> int:
+        return self.tok.get_vocab_size(with_added_tokens=True)
+
+    def token_id(self, token: str) -> int:
+        i = self.tok.token_to_id(token)
+        if i is None:
+            raise KeyError(f"token {token!r} is not in the vocabulary")
+        return i
+
+    def encode(self, text: str) -> list[int]:
+        return self.tok.encode(text, add_special_tokens=False).ids
+
+    def encode_batch(self, texts: Sequence[str]) -> list[list[int]]:
+        return [e.ids for e in self.tok.encode_batch(list(texts), add_special_tokens=False)]
+
+    def decode(self, ids: Sequence[int], skip_special_tokens: bool = False) -> str:
+        return self.tok.decode(list(ids), skip_special_tokens=skip_special_tokens)
+
+    def decode_batch(self, ids: Sequence[Sequence[int]], skip_special_tokens: bool = False) -> list[str]:
+        return self.tok.decode_batch([list(x) for x in ids], skip_special_tokens=skip_special_tokens)
