@@ -1,0 +1,185 @@
+"""The prefix-shared sampler and the Policy methods of the VLM, against independent per-prompt runs and a plain
+full-sequence forward."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from vlm_testlib import tiny_tokenizer
+
+from vlm import VLM, VLMPrompt, encode_prompt, preset
+from vlm.sampler import SamplingParams, filter_logits
+
+STOP = 7  # an arbitrary id used as the stop token in the tests below
+
+
+def _model(seed: int = 0) -> tuple[VLM, object]:
+    tok = tiny_tokenizer()
+    cfg = preset("micro", vocab_size=tok.vocab_size)
+    cfg.img_context_token_id, cfg.pad_token_id = tok.img_context_id, tok.pad_id
+    torch.manual_seed(seed)
+    return VLM(cfg).init_weights(std=0.1).eval(), tok
+
+
+def _prompts(model: VLM, tok) -> list[VLMPrompt]:
+    """Three prompts of different lengths: two images, none, one image."""
+    n = model.cfg.image_tokens_per_image
+    size = model.cfg.vision.image_size
+    g = torch.Generator().manual_seed(1)
+    msgs = [
+        "CAM_FRONT: <image>\nCAM_BACK: <image>\nthe ego car keeps speed",
+        "a pedestrian waits near the crossing while the car turns left at the junction and then stops",
+        "<image> stop",
+    ]
+    out = []
+    for text in msgs:
+        k = text.count("<image>")
+        ids = encode_prompt(tok, [{"role": "user", "content": text}], n)
+        out.append(VLMPrompt(ids, torch.randn(k, 3, size, size, generator=g) if k else None))
+    return out
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model, tok = _model()
+    return model, tok, _prompts(model, tok)
+
+
+def test_group_shared_greedy_equals_independent_unpadded_runs(setup):
+    model, _, prompts = setup
+    params = SamplingParams(max_new_tokens=16, greedy=True)
+    group = model.generate(model.prepare(prompts), 3, params)
+    for p, prompt in enumerate(prompts):
+        alone = model.generate(model.prepare([prompt]), 1, params)
+        for g in range(3):
+            assert torch.equal(group.ids[p * 3 + g], alone.ids[0]), (p, g)
+            assert torch.allclose(group.logprobs[p * 3 + g], alone.logprobs[0], atol=1e-5)
+    assert not torch.equal(group.ids[0], group.ids[3])  # different prompts, different text
+
+
+def test_sampled_logprobs_equal_recomputed_from_completion_hidden(setup):
+    model, _, prompts = setup
+    temp = 0.8
+    params = SamplingParams(max_new_tokens=12, temperature=temp, stop_token_ids=tuple(range(STOP, STOP + 60)))
+    ctx = model.prepare(prompts)
+    out = model.generate(ctx, 4, params, torch.Generator().manual_seed(3))
+    assert out.finished.any() and out.mask.float().mean() < 1  # some rows stopped early, so masking is exercised
+    rows = torch.arange(3).repeat_interleave(4)
+    with torch.no_grad():
+        h = model.completion_hidden(ctx, rows, out.ids, out.mask)
+    logp = torch.log_softmax(h @ model.output_embedding().T / temp, -1).gather(-1, out.ids[..., None])[..., 0]
+    assert (logp[out.mask] - out.logprobs[out.mask]).abs().max().item() < 1e-5
+    assert (out.logprobs[~out.mask] == 0).all()
+
+
+def test_completion_hidden_equals_full_sequence_forward(setup):
+    model, tok, prompts = setup
+    ctx = model.prepare(prompts)
+    g = torch.Generator().manual_seed(5)
+    rows = torch.tensor([2, 0, 2, 1])  # unsorted, repeated prompts
+    comp = torch.randint(20, tok.vocab_size, (4, 6), generator=g)
+    mask = torch.ones(4, 6, dtype=torch.bool)
+    with torch.no_grad():
+        h = model.completion_hidden(ctx, rows, comp, mask)
+        for b, p in enumerate(rows.tolist()):
+            ids = torch.tensor(prompts[p].input_ids + comp[b].tolist())[None]
+            full = model.hidden_states(ids, pixel_values=prompts[p].pixel_values)[0]
+            n = len(prompts[p].input_ids)
+            assert (h[b] - full[n - 1 : n + 5]).abs().max().item() < 1e-5, b
+
+
+def test_seeded_and_reproducible(setup):
+    model, _, prompts = setup
+    ctx = model.prepare(prompts)
+    params = SamplingParams(max_new_tokens=10, temperature=1.0, top_p=0.9, top_k=50)
+    a = model.generate(ctx, 2, params, torch.Generator().manual_seed(11))
+    b = model.generate(ctx, 2, params, torch.Generator().manual_seed(11))
+    c = model.generate(ctx, 2, params, torch.Generator().manual_seed(12))
+    assert torch.equal(a.ids, b.ids) and torch.equal(a.logprobs, b.logprobs)
+    assert not torch.equal(a.ids, c.ids)
+    assert not torch.equal(a.ids[0], a.ids[1])  # rows of one group sample independently
+
+
+def test_stop_tokens_mask_and_early_exit(setup):
+    model, tok, prompts = setup
+    stops = tuple(range(STOP, STOP + 150))
+    out = model.generate(model.prepare(prompts), 4, SamplingParams(max_new_tokens=40, temperature=1.0,
+                                                                   stop_token_ids=stops), torch.Generator().manual_seed(0))
+    assert out.ids.shape[1] < 40  # the loop left as soon as every row had stopped
+    assert out.finished.all()
+    stop_set = set(stops)
+    for row, n, mask in zip(out.ids.tolist(), out.lengths.tolist(), out.mask):
+        assert row[n - 1] in stop_set and not stop_set & set(row[: n - 1])
+        assert row[n:] == [tok.pad_id] * (len(row) - n)
+        assert mask[:n].all() and not mask[n:].any()
+
+
+def test_length_finish_and_multi_token_stop_sequence(setup):
+    model, _, prompts = setup
+    ctx = model.prepare(prompts[:1])
+    params = SamplingParams(max_new_tokens=8, temperature=1.0)
+    free = model.generate(ctx, 1, params, torch.Generator().manual_seed(4))
+    assert free.lengths.tolist() == [8] and not free.finished.any()
+    seq = free.ids[0, 2:4].tolist()
+    cut = model.generate(ctx, 1, params, torch.Generator().manual_seed(4), stop_sequences=[seq])
+    assert cut.finished.all() and cut.lengths.tolist() == [4]
+    assert torch.equal(cut.ids[0], free.ids[0, :4])
+
+
+def test_top_k_1_is_greedy(setup):
+    model, _, prompts = setup
+    ctx = model.prepare(prompts)
+    greedy = model.generate(ctx, 2, SamplingParams(max_new_tokens=8, greedy=True))
+    top1 = model.generate(ctx, 2, SamplingParams(max_new_tokens=8, temperature=0.7, top_k=1),
+                          torch.Generator().manual_seed(0))
+    assert torch.equal(greedy.ids, top1.ids)
+
+
+def test_filter_logits_hand_values():
+    logits = torch.tensor([[math.log(0.5), math.log(0.3), math.log(0.15), math.log(0.05)]])
+    keep = lambda x: torch.isfinite(x)[0].tolist()  # noqa: E731
+    assert keep(filter_logits(logits, 0, 0.7)) == [True, True, False, False]
+    assert keep(filter_logits(logits, 0, 0.81)) == [True, True, True, False]
+    assert keep(filter_logits(logits, 0, 0.4)) == [True, False, False, False]
+    assert keep(filter_logits(logits, 3, 1.0)) == [True, True, True, False]
+    assert keep(filter_logits(logits[:, [2, 0, 3, 1]], 0, 0.7)) == [False, True, False, True]  # order-free
+
+
+def test_completion_hidden_grad_and_frozen_vision(setup):
+    model, tok, prompts = setup
+    for p in model.vision_model.parameters():
+        p.requires_grad_(False)
+    try:
+        ctx = model.prepare(prompts)
+        assert all(f is None or not f.requires_grad for f in ctx.vit_features)
+        comp = torch.full((3, 4), 30)
+        h = model.completion_hidden(ctx, torch.arange(3), comp, torch.ones(3, 4, dtype=torch.bool))
+        h.sum().backward()
+        assert model.mlp1[1].weight.grad.abs().sum() > 0  # the projector trains through the stored features
+        assert model.language_model.model.layers[0].self_attn.q_proj.weight.grad.abs().sum() > 0
+        assert all(p.grad is None for p in model.vision_model.parameters())
+    finally:
+        for p in model.vision_model.parameters():
+            p.requires_grad_(True)
+        model.zero_grad(set_to_none=True)
+
+
+def test_trainable_vision_and_gradient_checkpointing_give_same_grads(setup):
+    model, tok, prompts = setup
+    ctx = model.prepare(prompts)
+    comp = torch.full((3, 4), 31)
+    mask = torch.ones(3, 4, dtype=torch.bool)
+    grads = []
+    for ckpt in (False, True):
+        model.set_gradient_checkpointing(ckpt)
+        model.zero_grad(set_to_none=True)
+        model.completion_hidden(ctx, torch.arange(3), comp, mask).pow(2).sum().backward()
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    model.set_gradient_checkpointing(False)
+    model.zero_grad(set_to_none=True)
+    assert "vision_model.encoder.layers.0.attn.qkv.weight" in grads[0]  # features recomputed with grad
+    assert grads[0].keys() == grads[1].keys()
+    for n in grads[0]:
+        assert torch.allclose(grads[0][n], grads[1][n], atol=1e-6), n
