@@ -1,0 +1,231 @@
+"""Checkpoint and resume: tensors in safetensors, everything else in JSON, nothing pickled.
+
+Layout of `RUN/checkpoints/step-00000042/`:
+    model.safetensors        policy weights (tied weights stored once, safetensors.torch.save_model)
+    ref_model.safetensors    frozen reference (only when there is one; it may have been synced since the start)
+    optimizer.safetensors    optimizer state tensors, keyed `state.<param index>.<name>`
+    state.json               step, data position, scheduler state, optimizer param groups, the resolved config
+    rng_rank<r>.safetensors  per-rank torch/CUDA/numpy RNG tensors
+    rng_rank<r>.json         per-rank python/numpy RNG scalars
+
+A checkpoint is written into `.tmp-step-XXXXXXXX/` and renamed to `step-XXXXXXXX/` only when every file is on disk,
+so a write killed midway leaves a `.tmp-` directory that `latest_checkpoint` never returns (and the next save
+removes). After a successful save only the newest `keep_last` checkpoints are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, load_model, save_file, save_model
+
+from grpo_core.dist import DistEnv, barrier
+
+_STEP_DIR = re.compile(r"^step-(\d{8})$")
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}:{e.lineno}: invalid JSON: {e.msg}") from None
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# --- RNG ------------------------------------------------------------------------------------------------------
+
+
+def rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """This process's torch / CUDA / numpy / python RNG states, split into tensors and JSON scalars."""
+    tensors = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"cuda.{i}"] = s
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    tensors["numpy.keys"] = torch.from_numpy(keys.astype(np.int64))
+    py = random.getstate()
+    scalars = {"numpy": [kind, int(pos), int(has_gauss), float(cached)], "python": [py[0], list(py[1]), py[2]]}
+    return tensors, scalars
+
+
+def set_rng_state(tensors: dict[str, torch.Tensor], scalars: dict[str, Any]) -> None:
+    torch.set_rng_state(tensors["torch"])
+    cuda = [tensors[k] for k in sorted(k for k in tensors if k.startswith("cuda."))]
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda)
+    kind, pos, has_gauss, cached = scalars["numpy"]
+    np.random.set_state((kind, tensors["numpy.keys"].numpy().astype(np.uint32), pos, has_gauss, cached))
+    version, internal, gauss = scalars["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+# --- optimizer ------------------------------------------------------------------------------------------------
+
+
+def _optimizer_split(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"state.{pid}.{k}"] = v.detach().contiguous().cpu()
+            else:
+                scalars.setdefault(str(pid), {})[k] = v
+    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in sd["param_groups"]]
+    return tensors, {"param_groups": groups, "scalar_state": scalars}
+
+
+def _optimizer_join(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
+    state: dict[int, dict[str, Any]] = {}
+    for key, v in tensors.items():
+        _, pid, name = key.split(".", 2)
+        state.setdefault(int(pid), {})[name] = v
+    for pid, st in meta["scalar_state"].items():
+        state.setdefault(int(pid), {}).update(st)
+    groups = []
+    for g in meta["param_groups"]:
+        g = dict(g)
+        if isinstance(g.get("betas"), list):
+            g["betas"] = tuple(g["betas"])
+        groups.append(g)
+    return {"state": state, "param_groups": groups}
+
+
+# --- save / find / load ---------------------------------------------------------------------------------------
+
+
+def checkpoint_root(run_dir: str | Path) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """Complete checkpoints, oldest first. Temp dirs of interrupted writes are never listed."""
+    root = checkpoint_root(run_dir)
+    if not root.is_dir():
+        return []
+    found = []
+    for p in root.iterdir():
+        m = _STEP_DIR.match(p.name)
+        if m and p.is_dir() and (p / "state.json").is_file():
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    found = list_checkpoints(run_dir)
+    return found[-1][1] if found else None
+
+
+def save_checkpoint(
+    env: DistEnv,
+    run_dir: str | Path,
+    step: int,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    state: dict[str, Any],
+    ref_model: torch.nn.Module | None = None,
+    keep_last: int = 2,
+) -> Path:
+    """Write one checkpoint collectively (every rank calls this; each writes its RNG, rank 0 the rest).
+
+    `state` is JSON data (data position, resolved config, ...) stored in state.json beside step and scheduler.
+    Assumes all ranks see `run_dir` (one machine, or a shared filesystem).
+    """
+    root = checkpoint_root(run_dir)
+    final = root / f"step-{step:08d}"
+    tmp = root / f".tmp-step-{step:08d}"
+    if env.is_main:
+        root.mkdir(parents=True, exist_ok=True)
+        for stale in root.glob(".tmp-step-*"):
+            shutil.rmtree(stale)
+        tmp.mkdir()
+    barrier(env, "checkpoint: temp dir")
+    rng_t, rng_s = rng_state()
+    save_file(rng_t, str(tmp / f"rng_rank{env.rank}.safetensors"))
+    _write_json(tmp / f"rng_rank{env.rank}.json", rng_s)
+    barrier(env, "checkpoint: rng written")
+    if env.is_main:
+        save_model(model, str(tmp / "model.safetensors"))
+        if ref_model is not None:
+            save_model(ref_model, str(tmp / "ref_model.safetensors"))
+        opt_t, opt_meta = _optimizer_split(optimizer)
+        save_file(opt_t, str(tmp / "optimizer.safetensors"))
+        doc = {
+            "step": step,
+            "world_size": env.world_size,
+            "scheduler": scheduler.state_dict(),
+            "optimizer": opt_meta,
+            **state,
+        }
+        _write_json(tmp / "state.json", doc)  # written last: its presence marks the directory complete
+        for f in tmp.iterdir():
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+        _fsync_dir(tmp)
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        _fsync_dir(root)
+        for _, old in list_checkpoints(run_dir)[:-keep_last]:
+            shutil.rmtree(old)
+    barrier(env, "checkpoint: committed")
+    return final
+
+
+def load_checkpoint(
+    env: DistEnv,
+    path: str | Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    ref_model: torch.nn.Module | None = None,
+) -> dict[str, Any]:
+    """Restore everything `save_checkpoint` wrote (this rank's RNG included). Returns the state.json contents."""
+    path = Path(path)
+    doc = _read_json(path / "state.json")
+    if doc.get("world_size") != env.world_size:
+        raise ValueError(
+            f"{path / 'state.json'}: checkpoint was written by world_size {doc.get('world_size')}, "
+            f"this run has {env.world_size}; per-rank RNG and data shards would not line up"
+        )
+    device = next(model.parameters()).device
+    load_model(model, str(path / "model.safetensors"), strict=True, device=str(device))
+    if ref_model is not None:
+        ref_file = path / "ref_model.safetensors"
+        if not ref_file.is_file():
+            raise ValueError(f"{ref_file}: missing; the run has a reference model (beta > 0) but the checkpoint not")
+        load_model(ref_model, str(ref_file), strict=True, device=str(device))
+    optimizer.load_state_dict(_optimizer_join(load_file(str(path / "optimizer.safetensors")), doc["optimizer"]))
+    scheduler.load_state_dict(doc["scheduler"])
+    rng_file = path / f"rng_rank{env.rank}.safetensors"
+    if not rng_file.is_file():
+        raise ValueError(f"{rng_file}: missing RNG state for rank {env.rank}")
+    set_rng_state(load_file(str(rng_file)), _read_json(path / f"rng_rank{env.rank}.json"))
+    return doc

@@ -1,0 +1,128 @@
+"""Training configs as dataclasses. Every field is documented where it is declared.
+
+`TrainConfig` holds what GRPO and SFT share (optimizer, schedule, precision, distributed, checkpoints, logging);
+`GRPOConfig` and `SFTConfig` add their own fields. `from_dict` builds one from a TOML table and names the bad key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from grpo_core.losses import LOSS_TYPES, SCALE_REWARDS
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 100  # optimizer-level training steps (GRPO: rollout batches; each gives `mu` updates)
+    seed: int = 0  # data order, sampling and any model randomness derive from this
+    micro_batch_size: int = 8  # rows per forward/backward; the step's gradient does not depend on it
+    # optimizer and schedule
+    lr: float = 1e-6
+    weight_decay: float = 0.0  # applied to >= 2-D weights only; norms and biases never decay
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+    warmup_steps: int = 0  # linear warmup over this many optimizer updates, then cosine
+    min_lr_ratio: float = 0.0  # the cosine ends at lr * min_lr_ratio
+    max_grad_norm: float = 1.0  # global L2 clip after the all-reduce; <= 0 disables clipping
+    # precision and memory
+    bf16: bool = False  # autocast to bfloat16 for forward passes (CPU and GPU); master weights stay fp32
+    gradient_checkpointing: bool = False  # asks the policy to recompute activations in backward
+    logprob_chunk: int = 1024  # completion tokens per chunk of the LM-head log-softmax
+    # distributed
+    device: str = "auto"  # auto | cpu | cuda | npu
+    dist_timeout_s: float = 600.0  # process-group timeout: a dead or stuck rank fails the others after this
+    grad_bucket_mb: float = 25.0  # flat all-reduce bucket size
+    # checkpoints, logging, guard
+    out_dir: str = ""  # run directory (metrics.jsonl, config.json, checkpoints/); "" writes nothing
+    save_every: int = 0  # checkpoint every N steps (and at the end); 0 = only at the end when out_dir is set
+    keep_last: int = 2  # checkpoints kept; older ones are deleted after a successful save
+    resume: bool = True  # continue from the newest complete checkpoint in out_dir when there is one
+    progress: bool = True  # tqdm bar on rank 0
+    max_consecutive_skips: int = 3  # non-finite loss/grad skips in a row before aborting
+
+    def validate(self) -> None:
+        positive = ("steps", "micro_batch_size", "logprob_chunk", "keep_last", "max_consecutive_skips")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"config key {name!r} must be >= 1, got {getattr(self, name)}")
+        if self.lr < 0 or self.warmup_steps < 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError("config keys 'lr' and 'warmup_steps' must be >= 0 and 'min_lr_ratio' in [0, 1]")
+
+
+@dataclass
+class GRPOConfig(TrainConfig):
+    prompts_per_step: int = 16  # global prompts per rollout batch (all ranks); the paper's batch 16
+    group_size: int = 6  # G completions per prompt; the paper's 6
+    mu: int = 1  # optimizer updates per rollout batch (PPO epochs); 1 = on-policy, ratio exactly 1
+    max_new_tokens: int = 256
+    temperature: float = 0.9  # sampling and log-prob temperature (ms-swift default)
+    top_p: float = 1.0
+    top_k: int = 0
+    stop_token_ids: tuple[int, ...] = ()
+    beta: float = 0.04  # k3 KL weight; 0 drops the reference model
+    epsilon: float = 0.2  # lower clip: rho >= 1 - epsilon
+    epsilon_high: float | None = None  # upper clip: rho <= 1 + epsilon_high; None = epsilon (DAPO uses 0.28)
+    log_ratio_clamp: float = 20.0  # |log rho| and |ref - logp| are clamped to this before exp
+    loss_type: str = "grpo"  # grpo | dapo | dr_grpo (see losses.loss_denominator)
+    scale_rewards: str = "group"  # group | batch | none (mean-only advantage)
+    adv_eps: float = 1e-4  # std floor: A = (r - mean) / (std + adv_eps)
+    drop_zero_std_groups: bool = False  # remove groups with all-equal rewards before the train passes
+    mask_truncated: bool = False  # completions that hit max_new_tokens get no loss (still counted, as TRL)
+    ref_sync_every: int = 0  # copy the policy into the reference every K steps; 0 = never
+
+    @property
+    def eps_high(self) -> float:
+        return self.epsilon if self.epsilon_high is None else self.epsilon_high
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("prompts_per_step", "mu", "max_new_tokens"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"config key {name!r} must be >= 1, got {getattr(self, name)}")
+        if self.group_size < 2:
+            raise ValueError(f"config key 'group_size' must be >= 2, got {self.group_size}")
+        if self.loss_type not in LOSS_TYPES:
+            raise ValueError(f"config key 'loss_type' must be one of {LOSS_TYPES}, got {self.loss_type!r}")
+        if self.scale_rewards not in SCALE_REWARDS:
+            raise ValueError(f"config key 'scale_rewards' must be one of {SCALE_REWARDS}, got {self.scale_rewards!r}")
+        if self.temperature <= 0 or self.epsilon < 0 or self.eps_high < 0 or self.beta < 0:
+            raise ValueError("config keys 'temperature' must be > 0 and 'epsilon', 'epsilon_high', 'beta' >= 0")
+
+
+@dataclass
+class SFTConfig(TrainConfig):
+    batch_size: int = 16  # global (prompt, completion) examples per optimizer step, all ranks together
+    lr: float = 1e-5
+
+    def validate(self) -> None:
+        super().validate()
+        if self.batch_size < 1:
+            raise ValueError(f"config key 'batch_size' must be >= 1, got {self.batch_size}")
+
+
+C = TypeVar("C", bound=TrainConfig)
+
+
+def from_dict(cls: type[C], d: dict[str, Any], where: str = "config") -> C:
+    """Build and validate a config from a plain dict (a TOML table). Unknown keys are an error naming them."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(fields)}")
+    kwargs = {}
+    for k, v in d.items():
+        default = getattr(cls, k, None)
+        kwargs[k] = tuple(v) if isinstance(default, tuple) and isinstance(v, list) else v
+    try:
+        cfg = cls(**kwargs)
+        cfg.validate()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from None
+    return cfg
+
+
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """The resolved config as JSON-ready values (tuples become lists)."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}

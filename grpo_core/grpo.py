@@ -1,0 +1,201 @@
+"""GRPO, read top to bottom: config -> init -> reference -> optimizer -> resume -> loop.
+
+Each step: take this rank's prompts (whole groups) -> prepare once -> sample G each -> rewards -> advantages ->
+old (mu > 1) and reference (beta > 0) log-probs without grad -> mu updates, each over the whole rollout batch in
+micro-batches -> explicit gradient all-reduce -> clip -> AdamW. Metrics are reduced across ranks from sums.
+
+What it leaves out: no value model, no vLLM/server generation, no sequence packing; reference KL only via k3.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from typing import Any, Sequence
+
+import torch
+
+from grpo_core.config import GRPOConfig
+from grpo_core.dist import DistEnv, init_distributed, reduce_sums, shard_range
+from grpo_core.losses import aggregate_loss, grpo_token_loss, loss_denominator, masked_sum
+from grpo_core.metrics import Sums, mean_std, ratio
+from grpo_core.rollout import RewardFn, RolloutBatch, policy_logprobs, rollout
+from grpo_core.train_common import (
+    autocast,
+    build_optimizer,
+    build_scheduler,
+    guarded_update,
+    maybe_save,
+    micro_slices,
+    start_run,
+    stream_take,
+    trainable_params,
+)
+
+
+def _sync(device: torch.device) -> float:
+    """Wall time after the device has finished queued work, so phase timings are honest on GPUs."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    elif device.type == "npu":
+        torch.npu.synchronize(device)
+    return time.perf_counter()
+
+
+def _no_grad_logprobs(model: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig) -> torch.Tensor:
+    out = torch.zeros(b.ids.shape, dtype=torch.float32, device=b.ids.device)
+    with torch.no_grad(), autocast(b.ids.device, cfg.bf16):
+        for sl in micro_slices(b.ids.shape[0], cfg.micro_batch_size):
+            out[sl] = policy_logprobs(
+                model, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk
+            )[0]
+    return out
+
+
+def grpo_update(policy: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig, denom: float, sums: Sums) -> bool:
+    """Forward/backward of one optimizer update over the whole rollout batch, in micro-batches.
+
+    Gradients accumulate in .grad; each micro-batch's loss is its share of the step loss (global `denom`), so the
+    accumulated gradient does not depend on the micro-batch size. Returns True if the summed loss is non-finite.
+    """
+    loss_total = torch.zeros((), dtype=torch.float64)
+    device = b.ids.device
+    for k in ("kl", "clip_low", "clip_high", "tokens", "entropy_sum"):
+        sums.add(f"train/{k}", 0.0)  # every rank reduces the same keys, even with no rows left
+    for sl in micro_slices(b.ids.shape[0], cfg.micro_batch_size):
+        mask = b.loss_mask[sl]
+        if not bool(mask.any()):
+            continue  # nothing to learn from these rows; grads stay as they are
+        with autocast(device, cfg.bf16):
+            logp, entropy = policy_logprobs(
+                policy, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk
+            )
+        # mu == 1: the rollout policy is the current one, so old = logp.detach() and the ratio is exactly 1.
+        old = logp.detach() if b.old_logp is None else b.old_logp[sl]
+        ref = None if b.ref_logp is None else b.ref_logp[sl]
+        tok_loss, s = grpo_token_loss(
+            logp, old, ref, b.advantages[sl], mask, cfg.beta, cfg.epsilon, cfg.eps_high, cfg.log_ratio_clamp
+        )
+        loss = aggregate_loss(tok_loss, mask, cfg.loss_type, denom)
+        loss.backward()
+        loss_total += loss.detach().double().cpu()
+        for k, v in s.items():
+            sums.add(f"train/{k}", v.item())
+        sums.add("train/entropy_sum", masked_sum(entropy.detach(), mask).item())
+    sums.add("train/loss", loss_total.item())
+    return not math.isfinite(loss_total.item())
+
+
+def _step_metrics(r: dict[str, float], cfg: GRPOConfig, reward_names: list[str]) -> dict[str, float]:
+    m: dict[str, float] = {}
+    for name in ["total", *reward_names]:
+        m[f"reward/{name}_mean"], m[f"reward/{name}_std"] = mean_std(r, f"reward/{name}")
+    m["reward/zero_std_frac"] = ratio(r, "groups/zero_std", "groups/n")
+    m["completion/length_mean"], _ = mean_std(r, "completion/length")
+    m["completion/truncated_frac"] = ratio(r, "completion/truncated", "completion/length.n")
+    m["train/loss"] = r.get("train/loss", 0.0) / cfg.mu
+    m["train/kl"] = ratio(r, "train/kl", "train/tokens")
+    m["train/clip_low_frac"] = ratio(r, "train/clip_low", "train/tokens")
+    m["train/clip_high_frac"] = ratio(r, "train/clip_high", "train/tokens")
+    m["train/clip_frac"] = m["train/clip_low_frac"] + m["train/clip_high_frac"]
+    m["train/entropy"] = ratio(r, "train/entropy_sum", "train/tokens")
+    return m
+
+
+def grpo_train(
+    policy: Any,
+    prompts: Sequence[Any],
+    reward_fn: RewardFn,
+    cfg: GRPOConfig,
+    env: DistEnv | None = None,
+    ref_policy: Any | None = None,
+) -> list[dict[str, float]]:
+    """Train `policy` (a grpo_core.policy.Policy nn.Module, already on its device) with GRPO.
+
+    prompts: opaque objects handed to `policy.prepare`; reward_fn(prompts, completions, group_size) ->
+    (total [B], {component: [B]}). ref_policy: the frozen reference (default: a deep copy of the policy at start).
+    Returns the per-step metrics (reduced over ranks; identical on every rank).
+    """
+    cfg.validate()
+    env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
+    device = policy.output_embedding().device
+    if cfg.gradient_checkpointing and not hasattr(policy, "set_gradient_checkpointing"):
+        raise ValueError("gradient_checkpointing = true but the policy has no set_gradient_checkpointing()")
+    if hasattr(policy, "set_gradient_checkpointing"):
+        policy.set_gradient_checkpointing(cfg.gradient_checkpointing)
+    ref = None
+    if cfg.beta != 0.0:
+        ref = ref_policy if ref_policy is not None else copy.deepcopy(policy)
+        ref.requires_grad_(False).eval()
+    params = trainable_params(policy)
+    optimizer = build_optimizer(policy, cfg)
+    scheduler = build_scheduler(optimizer, cfg, cfg.steps * cfg.mu)
+    run = start_run(env, cfg, policy, optimizer, scheduler, ref)
+    lo, hi = shard_range(cfg.prompts_per_step, env)
+    history: list[dict[str, float]] = []
+    reward_names: list[str] | None = None
+
+    while run.step < cfg.steps:
+        t0 = _sync(device)
+        order = stream_take(len(prompts), run.cursor, cfg.prompts_per_step, cfg.seed)
+        local = [prompts[i] for i in order[lo:hi]]
+        sums = Sums()
+        policy.eval()
+        with torch.no_grad(), autocast(device, cfg.bf16):
+            ctx = policy.prepare(local)
+            batch = rollout(env, policy, ctx, local, reward_fn, cfg, run.step, sums)
+        if reward_names is None:
+            reward_names = [k[len("reward/") : -len(".n")] for k in sorted(sums.s) if k.startswith("reward/")
+                            and k.endswith(".n") and k != "reward/total.n"]
+        t1 = _sync(device)
+        if cfg.mu > 1:
+            batch.old_logp = _no_grad_logprobs(policy, ctx, batch, cfg)
+        if ref is not None:
+            batch.ref_logp = _no_grad_logprobs(ref, ctx, batch, cfg)
+        t2 = _sync(device)
+
+        counts = reduce_sums(env, {"seqs": batch.ids.shape[0], "tokens": batch.loss_mask.sum().item()})
+        denom = loss_denominator(cfg.loss_type, int(counts["seqs"]), int(counts["tokens"]), cfg.max_new_tokens)
+        norms, skipped, t_fb, t_opt = [], 0, 0.0, 0.0
+        lr = optimizer.param_groups[0]["lr"]  # the lr of this step's first update
+        policy.train()
+        for _ in range(cfg.mu):
+            ta = _sync(device)
+            if counts["seqs"] == 0:  # every group dropped on every rank: no update, the schedule still moves
+                scheduler.step()
+                continue
+            nonfinite = grpo_update(policy, ctx, batch, cfg, denom, sums)
+            tb = _sync(device)
+            norm, was_skipped = guarded_update(env, params, optimizer, scheduler, cfg, nonfinite)
+            tc = _sync(device)
+            t_fb, t_opt = t_fb + (tb - ta), t_opt + (tc - tb)
+            norms.append(norm)
+            skipped += was_skipped
+            run.guard.record(was_skipped, run.step + 1)
+        del ctx
+        if cfg.ref_sync_every and ref is not None and (run.step + 1) % cfg.ref_sync_every == 0:
+            ref.load_state_dict(policy.state_dict())
+
+        reduced = reduce_sums(env, sums.s)
+        t3 = _sync(device)
+        metrics = _step_metrics(reduced, cfg, reward_names)
+        metrics.update({
+            "train/grad_norm": sum(norms) / len(norms) if norms else 0.0,
+            "train/lr": lr,
+            "train/skipped": float(skipped),
+            "train/seqs": counts["seqs"],
+            "perf/rollout_s": t1 - t0,
+            "perf/old_ref_logp_s": t2 - t1,
+            "perf/train_fwd_bwd_s": t_fb,
+            "perf/optimizer_s": t_opt,
+            "perf/step_s": t3 - t0,
+            "perf/tokens_per_s": reduced["completion/tokens"] / max(t3 - t0, 1e-9),
+        })
+        run.step += 1
+        run.cursor += cfg.prompts_per_step
+        run.logger.log(run.step, metrics)
+        history.append(metrics)
+        maybe_save(run, policy, optimizer, scheduler, ref)
+    run.logger.close()
+    return history

@@ -1,0 +1,93 @@
+"""Completion log-probs from final hidden states and the LM-head weight, without a [B, T, V] log-softmax.
+
+Only completion positions (mask True) are computed. Rows are processed `chunk` tokens at a time: each chunk's
+logits [chunk, V] live only inside the chunk, in forward and again in backward (recomputed), so peak memory is
+O(chunk * V) instead of O(B * T * V). log p = z[target] - logsumexp(z), with z = (h @ W^T) / temperature in fp32.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _logits(h: torch.Tensor, weight: torch.Tensor, temperature: float) -> torch.Tensor:
+    # [n, H] x [V, H] -> [n, V], then fp32 (fp64 stays fp64 so gradcheck works) before dividing by temperature.
+    z = h @ weight.to(h.dtype).t()
+    return z.to(torch.promote_types(z.dtype, torch.float32)) / temperature
+
+
+class _ChunkedTokenLogProb(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, h, weight, targets, temperature, chunk):  # h [N, H], weight [V, H], targets [N]
+        with torch.autocast(h.device.type, enabled=False):
+            out_dtype = torch.promote_types(h.dtype, torch.float32)
+            logp = torch.empty(h.shape[0], dtype=out_dtype, device=h.device)  # [N]
+            entropy = torch.empty_like(logp)  # [N]
+            lse = torch.empty_like(logp)  # [N]
+            for s in range(0, h.shape[0], chunk):
+                z = _logits(h[s : s + chunk], weight, temperature)  # [n, V]
+                lse_c = torch.logsumexp(z, dim=-1)  # [n]
+                lse[s : s + chunk] = lse_c
+                logp[s : s + chunk] = z.gather(1, targets[s : s + chunk, None]).squeeze(1) - lse_c
+                p = torch.exp(z - lse_c[:, None])
+                entropy[s : s + chunk] = lse_c - (p * z).sum(dim=-1)
+        ctx.save_for_backward(h, weight, targets, lse)
+        ctx.temperature, ctx.chunk = temperature, chunk
+        ctx.mark_non_differentiable(entropy)
+        return logp, entropy
+
+    @staticmethod
+    def backward(ctx, grad_logp, _grad_entropy):  # grad_logp [N]
+        h, weight, targets, lse = ctx.saved_tensors
+        t, chunk = ctx.temperature, ctx.chunk
+        grad_h = torch.empty_like(h) if ctx.needs_input_grad[0] else None
+        grad_w = torch.zeros(weight.shape, dtype=lse.dtype, device=weight.device) if ctx.needs_input_grad[1] else None
+        with torch.autocast(h.device.type, enabled=False):
+            for s in range(0, h.shape[0], chunk):
+                hc, g = h[s : s + chunk], grad_logp[s : s + chunk]
+                z = _logits(hc, weight, t)  # [n, V]
+                # d logp / d z = onehot(target) - softmax(z); the 1/T comes from z = raw / T.
+                dz = torch.exp(z - lse[s : s + chunk, None]).mul_(-g[:, None])
+                dz.scatter_add_(1, targets[s : s + chunk, None], g[:, None])
+                dz.div_(t)
+                if grad_h is not None:
+                    grad_h[s : s + chunk] = (dz.to(h.dtype) @ weight.to(h.dtype)).to(h.dtype)
+                if grad_w is not None:
+                    grad_w += dz.t() @ hc.to(dz.dtype)
+        return grad_h, (grad_w.to(weight.dtype) if grad_w is not None else None), None, None, None
+
+
+def token_logprobs(
+    hidden: torch.Tensor,  # [N, H]
+    weight: torch.Tensor,  # [V, H]
+    targets: torch.Tensor,  # [N] long
+    temperature: float = 1.0,
+    chunk: int = 1024,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """log softmax(h W^T / T)[target] per row and the entropy of that distribution: ([N] fp32, [N] fp32, no grad)."""
+    if hidden.ndim != 2 or targets.shape != hidden.shape[:1]:
+        raise ValueError(f"hidden must be [N, H] and targets [N], got {tuple(hidden.shape)}, {tuple(targets.shape)}")
+    if weight.ndim != 2 or weight.shape[1] != hidden.shape[1]:
+        raise ValueError(f"weight must be [V, {hidden.shape[1]}], got {tuple(weight.shape)}")
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    return _ChunkedTokenLogProb.apply(hidden, weight, targets, float(temperature), int(chunk))
+
+
+def completion_logprobs(
+    hidden: torch.Tensor,  # [B, T, H]: hidden[b, t] predicts ids[b, t]
+    weight: torch.Tensor,  # [V, H]
+    ids: torch.Tensor,  # [B, T] long
+    mask: torch.Tensor,  # [B, T] bool
+    temperature: float = 1.0,
+    chunk: int = 1024,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-token log-probs and entropies of the completion tokens: ([B, T] fp32, [B, T] fp32), 0 where mask is False."""
+    if hidden.shape[:2] != ids.shape or mask.shape != ids.shape:
+        raise ValueError(
+            f"hidden {tuple(hidden.shape)}, ids {tuple(ids.shape)} and mask {tuple(mask.shape)} must agree on [B, T]"
+        )
+    logp_flat, ent_flat = token_logprobs(hidden[mask], weight, ids[mask], temperature, chunk)  # [N], [N]
+    logp = hidden.new_zeros(ids.shape, dtype=logp_flat.dtype).masked_scatter(mask, logp_flat)
+    entropy = hidden.new_zeros(ids.shape, dtype=ent_flat.dtype).masked_scatter(mask, ent_flat)
+    return logp, entropy

@@ -1,0 +1,170 @@
+"""GRPO math as small pure functions: advantages, ratio, clipped surrogate, k3 KL and loss aggregation.
+
+Shapes: B = completion rows (P prompts x G samples, row `p * G + g` belongs to prompt `p`), T = completion tokens.
+Every aggregation divides by a denominator the caller passes in: the count over the *whole optimizer step*
+(all micro-batches, all ranks). Summing the per-micro-batch losses of one step, and summing gradients across
+ranks, then gives exactly the loss of the full batch on one device (see `loss_denominator`).
+
+The normalisations follow huggingface/trl `grpo_trainer.py` (REFERENCE.md section 6); tests compare against those
+formulas written out independently.
+"""
+
+from __future__ import annotations
+
+import torch
+
+LOSS_TYPES = ("grpo", "dapo", "dr_grpo")
+SCALE_REWARDS = ("group", "batch", "none")
+
+
+def group_advantages(
+    rewards: torch.Tensor,  # [B] float
+    group_size: int,
+    scale: str = "group",
+    eps: float = 1e-4,
+    batch_std: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Group-relative advantages A = (r - mean_G) / (std_G + eps) and the zero-variance flag of each group.
+
+    - std is Bessel-corrected (n - 1), as torch.std and TRL.
+    - `eps` is the std floor: |A| <= |r - mean| / eps, so a near-constant group cannot blow up. 1e-4 is TRL's.
+    - `scale`: "group" divides by each group's std, "batch" by one std over the batch (`batch_std` when the batch
+      spans ranks, else this batch's), "none" keeps only the mean baseline (A = r - mean_G, as nanochat).
+    - A group whose rewards are all exactly equal gets A = 0 (not round-off noise); it carries no signal.
+
+    Returns (advantages [B] float32, zero_std [B // group_size] bool).
+    """
+    if scale not in SCALE_REWARDS:
+        raise ValueError(f"scale_rewards must be one of {SCALE_REWARDS}, got {scale!r}")
+    if group_size < 2:
+        raise ValueError(f"group_size must be >= 2 for group-relative advantages, got {group_size}")
+    if rewards.ndim != 1 or rewards.numel() % group_size:
+        raise ValueError(f"rewards must be [P * {group_size}], got shape {tuple(rewards.shape)}")
+    r = rewards.float().view(-1, group_size)  # [P, G]
+    mean = r.mean(dim=1, keepdim=True)  # [P, 1]
+    zero_std = r.amax(dim=1) == r.amin(dim=1)  # [P]
+    centred = r - mean  # [P, G]
+    if scale == "group":
+        adv = centred / (r.std(dim=1, keepdim=True) + eps)
+    elif scale == "batch":
+        std = float(rewards.float().std()) if batch_std is None else float(batch_std)
+        adv = centred / (std + eps)
+    else:
+        adv = centred
+    adv = torch.where(zero_std[:, None], torch.zeros_like(adv), adv)
+    return adv.reshape(-1), zero_std
+
+
+def log_ratio(logp: torch.Tensor, old_logp: torch.Tensor, clamp: float = 20.0) -> torch.Tensor:
+    """log(pi_theta / pi_old) per token [B, T], clamped before any exp so one stale token cannot give inf."""
+    return (logp - old_logp).clamp(-clamp, clamp)
+
+
+def clipped_surrogate(
+    logp: torch.Tensor,  # [B, T]
+    old_logp: torch.Tensor,  # [B, T]
+    advantages: torch.Tensor,  # [B]
+    eps_low: float = 0.2,
+    eps_high: float = 0.2,
+    clamp: float = 20.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """PPO clipped surrogate as a loss: -min(rho * A, clip(rho, 1 - eps_low, 1 + eps_high) * A) per token.
+
+    Returns (loss [B, T], clipped_low [B, T] bool, clipped_high [B, T] bool). A token is counted as clipped where
+    the clip is what the min picks and so its gradient is zero: rho < 1 - eps_low with A < 0, or rho > 1 + eps_high
+    with A > 0 (TRL's definition of its clip ratios).
+    """
+    ratio = torch.exp(log_ratio(logp, old_logp, clamp))  # [B, T]
+    adv = advantages[:, None].to(ratio.dtype)  # [B, 1]
+    unclipped = ratio * adv
+    clipped = ratio.clamp(1.0 - eps_low, 1.0 + eps_high) * adv
+    loss = -torch.minimum(unclipped, clipped)
+    clipped_low = (ratio < 1.0 - eps_low) & (adv < 0)
+    clipped_high = (ratio > 1.0 + eps_high) & (adv > 0)
+    return loss, clipped_low, clipped_high
+
+
+def k3_kl(logp: torch.Tensor, ref_logp: torch.Tensor, clamp: float = 20.0) -> torch.Tensor:
+    """Per-token k3 estimator of KL(pi_theta || pi_ref): exp(ref - logp) - (ref - logp) - 1 >= 0, [B, T].
+
+    The difference is clamped like the log-ratio; the clamp only bites past e^20, where the estimate is useless.
+    """
+    d = (ref_logp - logp).clamp(-clamp, clamp)
+    return torch.exp(d) - d - 1.0
+
+
+def loss_denominator(loss_type: str, n_sequences: int, n_tokens: int, max_completion_length: int) -> float:
+    """The constant one optimizer step's summed loss is divided by. All counts are over the whole step.
+
+    - grpo:    n_sequences (each sequence's token mean is summed, then divided by the sequence count);
+    - dapo:    n_tokens (the token mean over the step);
+    - dr_grpo: n_sequences * max_completion_length (a constant, as Dr. GRPO / TRL's `dr_grpo`).
+    Counts below 1 are raised to 1 so an empty step gives a zero loss, not NaN.
+    """
+    if loss_type == "grpo":
+        d = n_sequences
+    elif loss_type == "dapo":
+        d = n_tokens
+    elif loss_type == "dr_grpo":
+        d = n_sequences * max_completion_length
+    else:
+        raise ValueError(f"loss_type must be one of {LOSS_TYPES}, got {loss_type!r}")
+    return float(max(d, 1))
+
+
+def aggregate_loss(
+    per_token_loss: torch.Tensor,  # [B, T]
+    mask: torch.Tensor,  # [B, T] bool
+    loss_type: str,
+    denominator: float,
+) -> torch.Tensor:
+    """This micro-batch's share of the step loss (a scalar): summed over micro-batches it is the step loss.
+
+    grpo sums each sequence's token mean; dapo and dr_grpo sum tokens. Both are then divided by `denominator`
+    from `loss_denominator`. Masked positions are zeroed with `where`, so a NaN there cannot leak in.
+    """
+    m = mask.to(per_token_loss.dtype)
+    masked = torch.where(mask, per_token_loss, torch.zeros_like(per_token_loss))
+    if loss_type == "grpo":
+        total = (masked.sum(dim=1) / m.sum(dim=1).clamp(min=1.0)).sum()
+    elif loss_type in ("dapo", "dr_grpo"):
+        total = masked.sum()
+    else:
+        raise ValueError(f"loss_type must be one of {LOSS_TYPES}, got {loss_type!r}")
+    return total / denominator
+
+
+def masked_sum(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Sum of x over True positions of mask (NaN-safe on masked-out positions)."""
+    return torch.where(mask, x, torch.zeros_like(x)).sum()
+
+
+def grpo_token_loss(
+    logp: torch.Tensor,  # [B, T] current policy, with grad
+    old_logp: torch.Tensor,  # [B, T] rollout-time policy, no grad
+    ref_logp: torch.Tensor | None,  # [B, T] frozen reference, no grad; None when beta == 0
+    advantages: torch.Tensor,  # [B]
+    mask: torch.Tensor,  # [B, T] bool
+    beta: float = 0.04,
+    eps_low: float = 0.2,
+    eps_high: float = 0.2,
+    clamp: float = 20.0,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Per-token GRPO loss [B, T] = clipped surrogate + beta * k3, plus masked *sums* for exact metric reduction.
+
+    The sums (`kl`, `clip_low`, `clip_high`, `tokens`) are detached; divide by the reduced `tokens` for means.
+    """
+    loss, low, high = clipped_surrogate(logp, old_logp, advantages, eps_low, eps_high, clamp)
+    sums: dict[str, torch.Tensor] = {}
+    if beta != 0.0:
+        if ref_logp is None:
+            raise ValueError("beta != 0 needs reference log-probs")
+        kl = k3_kl(logp, ref_logp, clamp)
+        loss = loss + beta * kl
+        sums["kl"] = masked_sum(kl.detach(), mask)
+    else:
+        sums["kl"] = logp.new_zeros(())
+    sums["clip_low"] = (low & mask).sum().to(logp.dtype)
+    sums["clip_high"] = (high & mask).sum().to(logp.dtype)
+    sums["tokens"] = mask.sum().to(logp.dtype)
+    return loss, sums

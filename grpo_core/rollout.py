@@ -1,0 +1,128 @@
+"""One rollout batch: sample G completions per prompt, score them, turn rewards into group advantages.
+
+The context from `policy.prepare` is made once per step by the caller and reused by the rollout, the old and
+reference log-prob passes and every train pass: frozen vision features are never recomputed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from grpo_core.config import GRPOConfig
+from grpo_core.dist import DistEnv, rank_seed, reduce_sums
+from grpo_core.logprobs import completion_logprobs
+from grpo_core.losses import group_advantages
+from grpo_core.metrics import Sums
+from grpo_core.policy import Completions, SamplingParams
+
+RewardFn = Callable[[list, Completions, int], tuple[Any, dict[str, Any]]]
+
+
+@dataclass
+class RolloutBatch:
+    """The rows the train passes use (zero-variance groups already removed when asked)."""
+
+    prompt_index: torch.Tensor  # [B] long, row -> prompt of ctx
+    ids: torch.Tensor  # [B, Tc] long
+    gen_mask: torch.Tensor  # [B, Tc] bool, the generated tokens (what completion_hidden must see)
+    loss_mask: torch.Tensor  # [B, Tc] bool, gen_mask minus truncated rows when mask_truncated
+    advantages: torch.Tensor  # [B] float32
+    old_logp: torch.Tensor | None = None  # [B, Tc], only when mu > 1
+    ref_logp: torch.Tensor | None = None  # [B, Tc], only when beta > 0
+
+
+def _as_rewards(x: Any, n: int, what: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x, dtype=np.float64) if not isinstance(x, torch.Tensor) else x).double()
+    if t.shape != (n,):
+        raise ValueError(f"reward_fn returned {what} of shape {tuple(t.shape)}; expected [{n}] (one per completion)")
+    return t.cpu()
+
+
+def policy_logprobs(
+    policy: Any,
+    ctx: Any,
+    prompt_index: torch.Tensor,  # [b]
+    ids: torch.Tensor,  # [b, Tc]
+    gen_mask: torch.Tensor,  # [b, Tc] bool
+    temperature: float,
+    chunk: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-token log-probs and entropies [b, Tc] of `ids` under the policy at `temperature`; 0 off the mask.
+
+    Columns after the last generated token of these rows are never run through the model.
+    """
+    logp = torch.zeros(ids.shape, dtype=torch.float32, device=ids.device)
+    entropy = torch.zeros_like(logp)
+    cols = gen_mask.any(dim=0).nonzero()
+    if cols.numel() == 0:
+        return logp, entropy
+    t = int(cols.max()) + 1
+    hidden = policy.completion_hidden(ctx, prompt_index, ids[:, :t], gen_mask[:, :t])  # [b, t, H]
+    lp, ent = completion_logprobs(hidden, policy.output_embedding(), ids[:, :t], gen_mask[:, :t], temperature, chunk)
+    if t == ids.shape[1]:
+        return lp, ent
+    return torch.cat((lp, logp[:, t:]), dim=1), torch.cat((ent, entropy[:, t:]), dim=1)
+
+
+def rollout(
+    env: DistEnv,
+    policy: Any,
+    ctx: Any,
+    prompts: Sequence[Any],
+    reward_fn: RewardFn,
+    cfg: GRPOConfig,
+    step: int,
+    sums: Sums,
+) -> RolloutBatch:
+    """Sample, score and compute advantages for this rank's prompts. Adds reward/length metrics to `sums`."""
+    g = cfg.group_size
+    device = policy.output_embedding().device
+    gen = torch.Generator(device=device).manual_seed(rank_seed(cfg.seed, step, env.rank))
+    params = SamplingParams(
+        max_new_tokens=cfg.max_new_tokens,
+        temperature=cfg.temperature,
+        top_p=cfg.top_p,
+        top_k=cfg.top_k,
+        stop_token_ids=tuple(cfg.stop_token_ids),
+    )
+    comp = policy.generate(ctx, g, params, gen)
+    n = len(prompts) * g
+    if comp.ids.shape[0] != n:
+        raise ValueError(f"policy.generate returned {comp.ids.shape[0]} rows for {len(prompts)} prompts x G={g}")
+    total, components = reward_fn(list(prompts), comp, g)
+    rewards = _as_rewards(total, n, "total")
+    sums.add_values("reward/total", rewards)
+    for name in sorted(components):
+        sums.add_values(f"reward/{name}", _as_rewards(components[name], n, f"component {name!r}"))
+
+    batch_std = None
+    if cfg.scale_rewards == "batch":  # one std over the global batch, from exact cross-rank sums
+        r = reduce_sums(env, {"n": n, "s": rewards.sum().item(), "sq": (rewards * rewards).sum().item()})
+        mean = r["s"] / r["n"]
+        batch_std = max((r["sq"] - r["n"] * mean * mean) / max(r["n"] - 1, 1), 0.0) ** 0.5
+    adv, zero_std = group_advantages(rewards, g, cfg.scale_rewards, cfg.adv_eps, batch_std)
+    sums.add("groups/zero_std", zero_std.sum().item())
+    sums.add("groups/n", zero_std.numel())
+    sums.add_values("completion/length", comp.lengths.float())
+    sums.add("completion/truncated", (~comp.finished).sum().item())
+    sums.add("completion/tokens", comp.mask.sum().item())
+
+    keep = torch.arange(n)
+    if cfg.drop_zero_std_groups:
+        keep = keep[~zero_std.repeat_interleave(g)]
+    keep_dev = keep.to(device)
+    gen_mask = comp.mask.bool().index_select(0, keep_dev)
+    loss_mask = gen_mask
+    if cfg.mask_truncated:
+        loss_mask = gen_mask & comp.finished.bool().index_select(0, keep_dev)[:, None]
+    return RolloutBatch(
+        prompt_index=(keep // g).to(device),
+        ids=comp.ids.index_select(0, keep_dev),
+        gen_mask=gen_mask,
+        loss_mask=loss_mask,
+        advantages=adv.index_select(0, keep).to(device),
+    )

@@ -1,0 +1,113 @@
+"""Supervised fine-tuning through the same policy path as GRPO: loss = -log p(completion tokens) at T = 1.
+
+An example is (prompt object, completion token ids): the prompt goes to `policy.prepare`, the completion ids are
+the assistant tokens (include the end-of-turn token if the model should learn to stop). Only those tokens carry
+loss, so the cross-entropy is masked to the assistant turn by construction. The loss is the token mean over the
+whole optimizer step (all micro-batches, all ranks). Optimizer, schedule, gradient all-reduce, NaN guard,
+checkpoints and logging are the ones GRPO uses.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Sequence
+
+import torch
+
+from grpo_core.config import SFTConfig
+from grpo_core.dist import DistEnv, init_distributed, reduce_sums, shard_range
+from grpo_core.losses import masked_sum
+from grpo_core.rollout import policy_logprobs
+from grpo_core.train_common import (
+    autocast,
+    build_optimizer,
+    build_scheduler,
+    guarded_update,
+    maybe_save,
+    micro_slices,
+    start_run,
+    stream_take,
+    trainable_params,
+)
+
+SFTExample = tuple[Any, Sequence[int]]
+
+
+def pad_completions(
+    completions: Sequence[Sequence[int]], pad_id: int, device: torch.device, first_index: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Right-pad token lists: (ids [B, T] long, mask [B, T] bool). `first_index` names examples in errors."""
+    for i, c in enumerate(completions):
+        if len(c) == 0:
+            raise ValueError(f"SFT example {first_index + i}: the completion has no tokens")
+    t = max(len(c) for c in completions)
+    ids = torch.full((len(completions), t), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(completions), t), dtype=torch.bool)
+    for i, c in enumerate(completions):
+        ids[i, : len(c)] = torch.as_tensor(list(c), dtype=torch.long)
+        mask[i, : len(c)] = True
+    return ids.to(device), mask.to(device)
+
+
+def sft_train(
+    policy: Any,
+    examples: Sequence[SFTExample],
+    cfg: SFTConfig,
+    env: DistEnv | None = None,
+    pad_id: int = 0,
+) -> list[dict[str, float]]:
+    """Train `policy` on (prompt, completion ids) pairs. Returns per-step metrics reduced over ranks."""
+    cfg.validate()
+    env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
+    device = policy.output_embedding().device
+    if hasattr(policy, "set_gradient_checkpointing"):
+        policy.set_gradient_checkpointing(cfg.gradient_checkpointing)
+    elif cfg.gradient_checkpointing:
+        raise ValueError("gradient_checkpointing = true but the policy has no set_gradient_checkpointing()")
+    params = trainable_params(policy)
+    optimizer = build_optimizer(policy, cfg)
+    scheduler = build_scheduler(optimizer, cfg, cfg.steps)
+    run = start_run(env, cfg, policy, optimizer, scheduler, None)
+    lo, hi = shard_range(cfg.batch_size, env)
+    history: list[dict[str, float]] = []
+
+    while run.step < cfg.steps:
+        t0 = time.perf_counter()
+        order = stream_take(len(examples), run.cursor, cfg.batch_size, cfg.seed)[lo:hi]
+        prompts = [examples[i][0] for i in order]
+        ids, mask = pad_completions([examples[i][1] for i in order], pad_id, device, first_index=order[0])
+        with torch.no_grad(), autocast(device, cfg.bf16):
+            ctx = policy.prepare(prompts)
+        n_tok = reduce_sums(env, {"tokens": mask.sum().item()})["tokens"]
+        rows = torch.arange(len(order), device=device)
+        policy.train()
+        nll_sum = torch.zeros((), dtype=torch.float64)
+        for sl in micro_slices(len(order), cfg.micro_batch_size):
+            with autocast(device, cfg.bf16):
+                logp, _ = policy_logprobs(policy, ctx, rows[sl], ids[sl], mask[sl], 1.0, cfg.logprob_chunk)
+            nll = -masked_sum(logp, mask[sl])
+            (nll / n_tok).backward()
+            nll_sum += nll.detach().double().cpu()
+        del ctx
+        lr = optimizer.param_groups[0]["lr"]
+        norm, skipped = guarded_update(env, params, optimizer, scheduler, cfg, not math.isfinite(nll_sum.item()))
+        run.guard.record(skipped, run.step + 1)
+        r = reduce_sums(env, {"nll": nll_sum.item()})
+        dt = time.perf_counter() - t0
+        metrics = {
+            "train/loss": r["nll"] / max(n_tok, 1.0),
+            "train/tokens": n_tok,
+            "train/grad_norm": norm,
+            "train/lr": lr,
+            "train/skipped": float(skipped),
+            "perf/step_s": dt,
+            "perf/tokens_per_s": n_tok / max(dt, 1e-9),
+        }
+        run.step += 1
+        run.cursor += cfg.batch_size
+        run.logger.log(run.step, metrics)
+        history.append(metrics)
+        maybe_save(run, policy, optimizer, scheduler, None)
+    run.logger.close()
+    return history
