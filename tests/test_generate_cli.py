@@ -1,0 +1,100 @@
+"""`drive-r1 generate` end to end in a subprocess: same text as transformers on an HF Qwen2 directory, images on a
+drive-r1 checkpoint, and one-line errors with exit code 2 on bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from PIL import Image
+from vlm_testlib import hf_qwen2_dir, tiny_tokenizer
+
+from vlm import VLM, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
+from vlm.sampler import SamplingParams
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "drive_r1.cli", "generate", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+@pytest.fixture(scope="module")
+def hf_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("hf_cli")
+    hf, tok = hf_qwen2_dir(d, seed=2)
+    return d, hf, tok
+
+
+def test_greedy_cli_prints_hf_generate_text(hf_dir):
+    d, hf, tok = hf_dir
+    prompt = "the ego car keeps speed and turns left"
+    ids = torch.tensor([encode_prompt(tok, [{"role": "user", "content": prompt}])])
+    stops = [tok.im_end_id, tok.pad_id]
+    with torch.no_grad():
+        ref = hf.generate(input_ids=ids, max_new_tokens=32, do_sample=False, eos_token_id=stops,
+                          pad_token_id=tok.pad_id)[0, ids.shape[1]:].tolist()
+    if ref and ref[-1] in stops:
+        ref = ref[:-1]
+    assert len(ref) > 5
+    res = _run("--model", str(d), "--prompt", prompt, "--greedy", "--max-new-tokens", "32")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == tok.decode(ref) + "\n"
+
+
+def test_vlm_checkpoint_with_image_round_trips(tmp_path):
+    tok = tiny_tokenizer()
+    cfg = preset("micro", vocab_size=tok.vocab_size)
+    cfg.img_context_token_id, cfg.pad_token_id = tok.img_context_id, tok.pad_id
+    cfg.stop_token_ids = (tok.im_end_id,)
+    torch.manual_seed(0)
+    model = VLM(cfg).init_weights(std=0.1).eval()
+    save_pretrained(model, tok, tmp_path / "ckpt")
+    save_pretrained(model, tok, tmp_path / "ckpt")  # overwriting an existing checkpoint works
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]  # no temp dirs left behind
+    assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["architecture"] == "DriveR1VLM"
+    loaded, _ = load_pretrained(tmp_path / "ckpt")
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k
+    Image.new("RGB", (64, 48), (10, 200, 30)).save(tmp_path / "cam.png")
+    prompt = "CAM_FRONT: <image>\nMission Goal: LEFT"
+    ids = encode_prompt(tok, [{"role": "user", "content": prompt}], cfg.image_tokens_per_image)
+    pix = load_image(tmp_path / "cam.png", cfg.vision.image_size)[None]
+    out = model.generate(model.prepare([VLMPrompt(ids, pix)]), 1,
+                         SamplingParams(max_new_tokens=12, greedy=True, stop_token_ids=cfg.stop_token_ids))
+    comp = out.ids[0, : out.lengths[0]].tolist()
+    comp = comp[:-1] if out.finished[0] else comp
+    res = _run("--model", str(tmp_path / "ckpt"), "--prompt", prompt, "--image", str(tmp_path / "cam.png"),
+               "--greedy", "--max-new-tokens", "12")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == tok.decode(comp) + "\n"
+
+
+def test_bad_input_gives_one_line_and_exit_2(hf_dir, tmp_path):
+    d, _, _ = hf_dir
+    bad_arch = tmp_path / "bad_arch"
+    bad_arch.mkdir()
+    (bad_arch / "config.json").write_text(json.dumps({"architectures": ["GPT2LMHeadModel"]}))
+    missing = tmp_path / "missing_tensors"
+    missing.mkdir()
+    from safetensors.torch import load_file, save_file
+
+    state = load_file(str(d / "model.safetensors"))
+    del state["model.norm.weight"]
+    save_file(state, str(missing / "model.safetensors"))
+    for f in ("config.json", "tokenizer.json"):
+        (missing / f).write_text((d / f).read_text())
+    cases = [
+        (["--model", str(tmp_path / "nope"), "--prompt", "x"], "no such checkpoint directory"),
+        (["--model", str(bad_arch), "--prompt", "x"], "unknown architecture 'GPT2LMHeadModel'"),
+        (["--model", str(missing), "--prompt", "x"], "missing tensors: language_model.model.norm.weight"),
+        (["--model", str(d), "--prompt", "stop " * 200, "--max-new-tokens", "8"], "exceeds the model context of 256"),
+        (["--model", str(d), "--prompt", "x", "--image", str(tmp_path / "a.png")], "text-only model, cannot take --image"),
+    ]
+    for argv, needle in cases:
+        res = _run(*argv)
+        assert res.returncode == 2, (argv, res.stderr)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], (needle, res.stderr)
