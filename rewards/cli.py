@@ -1,0 +1,188 @@
+"""`drive-r1 score`: L2, collision and mean rewards of a predictions file against a planning-sample JSONL.
+
+    drive-r1 score --data VAL.jsonl --predictions PRED.jsonl [--protocol stp3|uniad] [--collision grid|polygon]
+                   [--json]
+
+PRED.jsonl has one object per line: {"id": ..., "text": "<raw model output>"} or {"id": ..., "trajectory": [[x, y]
+x 6]}. Every sample in VAL is scored: one without a (parseable) prediction counts as a failure. Prediction ids
+that are unknown or repeated (the first line wins) are reported with their counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence, Union
+
+import numpy as np
+
+from data.schema import N_FUTURE, PlanningSample, read_samples
+
+from .metrics import COLLISION_MODES, PROTOCOLS, planning_metrics
+from .parse import Parsed, parse_output, points_array
+from .rewards import RewardConfig, compute_rewards, trajectory_reward
+
+Prediction = Union[str, Sequence[Sequence[float]]]  # raw text, or 6 (x, y) points
+
+
+@dataclass
+class IdReport:
+    matched: int = 0
+    unknown: list[str] = field(default_factory=list)  # ids in predictions but not in the data
+    duplicate: list[str] = field(default_factory=list)  # ids seen again after their first line
+    missing: list[str] = field(default_factory=list)  # data ids with no prediction
+
+    def line(self) -> str:
+        return (
+            f"ids: matched {self.matched}, unknown {len(self.unknown)}, duplicate {len(self.duplicate)}, "
+            f"missing {len(self.missing)} (missing ids count as failures)"
+        )
+
+
+def _check_points(v: Any, where: str) -> list[list[float]]:
+    ok = isinstance(v, list) and len(v) == N_FUTURE and all(
+        isinstance(p, list) and len(p) == 2 and all(
+            isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in p
+        ) for p in v
+    )
+    if not ok:
+        raise ValueError(f"{where}: field 'trajectory': expected {N_FUTURE} [x, y] finite numbers, got {v!r:.80}")
+    return v
+
+
+def read_predictions(path: str | Path) -> list[tuple[str, Prediction]]:
+    """[(id, text or points)] in file order. A malformed line raises ValueError naming file:line and field."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    out: list[tuple[str, Prediction]] = []
+    with open(path, encoding="utf-8") as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            where = f"{path}:{lineno}"
+            try:
+                obj = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{where}: not valid JSON ({e.msg})") from None
+            if not isinstance(obj, dict):
+                raise ValueError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+            if not isinstance(obj.get("id"), str):
+                raise ValueError(f"{where}: field 'id': expected a string, got {obj.get('id')!r}")
+            has_text, has_traj = "text" in obj, "trajectory" in obj
+            if has_text == has_traj:
+                raise ValueError(f"{where}: expected exactly one of 'text' or 'trajectory'")
+            if has_text and not isinstance(obj["text"], str):
+                raise ValueError(f"{where}: field 'text': expected a string, got {type(obj['text']).__name__}")
+            out.append((obj["id"], obj["text"] if has_text else _check_points(obj["trajectory"], where)))
+    return out
+
+
+def match_predictions(
+    samples: Sequence[PlanningSample], predictions: Mapping[str, Prediction] | Iterable[tuple[str, Prediction]]
+) -> tuple[list[Prediction | None], IdReport]:
+    """Align predictions to samples -> ([prediction or None per sample], report). The first of repeated ids wins."""
+    items = predictions.items() if isinstance(predictions, Mapping) else predictions
+    known = {s.id for s in samples}
+    first: dict[str, Prediction] = {}
+    rep = IdReport()
+    for pid, pred in items:
+        if pid not in known:
+            rep.unknown.append(pid)
+        elif pid in first:
+            rep.duplicate.append(pid)
+        else:
+            first[pid] = pred
+    aligned = [first.get(s.id) for s in samples]
+    rep.missing = [s.id for s, p in zip(samples, aligned) if p is None]
+    rep.matched = len(samples) - len(rep.missing)
+    return aligned, rep
+
+
+def score_predictions(
+    samples: Sequence[PlanningSample],
+    predictions: Mapping[str, Prediction] | Iterable[tuple[str, Prediction]],
+    protocol: str = "stp3",
+    collision: str = "grid",
+    reward_config: RewardConfig | None = None,
+) -> dict:
+    """The `--json` object: {protocol, n, parse_failures, l2{1s,2s,3s,avg}, collision{...} %, rewards{name: mean}}.
+
+    n = len(samples); parse_failures counts samples whose prediction is missing or does not parse; those are left
+    out of L2 and collision (every per-step denominator) and score 0 trajectory reward. `rewards` holds every
+    reward component and `total` when all predictions are text, only `trajectory` when any is a point list.
+    """
+    aligned, _ = match_predictions(samples, predictions)
+    parsed: list[Parsed] = []
+    all_text = True
+    for p in aligned:
+        if p is None:
+            parsed.append(Parsed(None, None, "missing"))
+        elif isinstance(p, str):
+            parsed.append(parse_output(p))
+        else:
+            all_text = False
+            parsed.append(Parsed(None, np.asarray(p, dtype=np.float64).reshape(N_FUTURE, 2), "ok"))
+    pts, ok = points_array(parsed)
+    m = planning_metrics(pts, ok, samples, protocol, collision)
+    if all_text:
+        total, comps = compute_rewards(parsed, samples, reward_config)
+        rewards = {k: float(v.mean()) if len(v) else 0.0 for k, v in comps.items()}
+        rewards["total"] = float(total.mean()) if len(total) else 0.0
+    else:
+        cfg = reward_config or RewardConfig()
+        tr = trajectory_reward(parsed, samples, cfg.distance)
+        rewards = {"trajectory": float(tr.mean()) if len(tr) else 0.0}
+    return {
+        "protocol": protocol,
+        "n": len(samples),
+        "parse_failures": int((~ok).sum()),
+        "l2": m["l2"],
+        "collision": m["collision"],
+        "rewards": rewards,
+    }
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def markdown_table(result: dict, collision: str) -> str:
+    """The paper's layout: L2 (m) 1s 2s 3s Avg | Collision (%) 1s 2s 3s Avg."""
+    keys = ("1s", "2s", "3s", "avg")
+    head = "| protocol | " + " | ".join(f"L2 {k} (m)" for k in keys) + " | " + " | ".join(
+        f"Col. {k} (%)" for k in keys) + " |"
+    row = f"| {result['protocol']} ({collision}) | " + " | ".join(_fmt(result["l2"][k]) for k in keys) + " | " + \
+        " | ".join(_fmt(result["collision"][k]) for k in keys) + " |"
+    n, fail = result["n"], result["parse_failures"]
+    pct = 100.0 * fail / n if n else 0.0
+    rewards = ", ".join(f"{k} {v:.4f}" for k, v in result["rewards"].items())
+    return "\n".join([
+        head, "|" + "---|" * 9, row, "",
+        f"n = {n}; parse failures = {fail} ({pct:.2f}%), excluded from L2 and collision",
+        f"mean rewards: {rewards}",
+    ])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="drive-r1 score", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True, help="planning-sample JSONL (the GT)")
+    ap.add_argument("--predictions", required=True, help="JSONL of {id, text} or {id, trajectory}")
+    ap.add_argument("--protocol", choices=PROTOCOLS, default="stp3")
+    ap.add_argument("--collision", choices=COLLISION_MODES, default="grid")
+    ap.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
+    args = ap.parse_args(argv)
+    samples = read_samples(args.data)
+    preds = read_predictions(args.predictions)
+    _, rep = match_predictions(samples, preds)
+    result = score_predictions(samples, preds, args.protocol, args.collision)
+    print(rep.line(), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps(result, allow_nan=False))
+    else:
+        print(markdown_table(result, args.collision))
+    return 0

@@ -1,0 +1,187 @@
+"""Open-loop planning metrics: L2 (m) and collision rate (%) at 1 s / 2 s / 3 s and their Avg.
+
+Protocols (REFERENCE.md section 3):
+  stp3   the value at horizon k is the mean of the per-step values over steps 1..k (ST-P3 `evaluate.py`, VAD);
+         collision against vehicles and humans.
+  uniad  the value at step k itself (UniAD); collision against vehicles only.
+Per step t, a value is a mean over the samples whose GT step t is valid (`future_mask`) and whose prediction parsed:
+  L2_t  = sum_b |pred_bt - gt_bt| / n_t
+  Col_t = 100 * sum_b [pred box at t hits an agent and the GT box at t does not] / n_t
+Prediction failures are excluded from every n_t and reported by the caller as a count (see rewards/README.md).
+
+Collision modes:
+  grid     the ST-P3 rule on the 0.5 m BEV grid (`rewards.raster`): the unrotated ego box rasterised once, shifted per
+           waypoint with int truncation and clipping, agent boxes rasterised as cv2.fillPoly does.
+  polygon  exact shapely intersection of rotated boxes; the ego box heads along the waypoint delta (kept from the
+           previous step while the ego moves less than HEADING_MIN_STEP), its centre 0.5 m ahead along that heading.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import shapely
+
+from data.schema import HUMAN_CATEGORIES, N_FUTURE, VEHICLE_CATEGORIES, PlanningSample
+
+from .raster import (
+    EGO_FORWARD_OFFSET,
+    EGO_LENGTH,
+    EGO_WIDTH,
+    agent_polygon_cells,
+    box_corners,
+    covers,
+    shift_ego_cells,
+)
+
+PROTOCOLS = ("stp3", "uniad")
+COLLISION_MODES = ("grid", "polygon")
+HORIZONS = (("1s", 2), ("2s", 4), ("3s", 6))  # column -> number of 0.5 s steps
+HEADING_MIN_STEP = 0.1  # m; below this the delta's direction is noise, so the previous heading is kept
+_CHUNK = 16384  # candidate (sample, agent, step) triples tested at once; bounds the [K, 32, 4] temporaries
+
+
+def protocol_categories(protocol: str) -> tuple[str, ...]:
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol {protocol!r} is not one of {list(PROTOCOLS)}")
+    return VEHICLE_CATEGORIES + HUMAN_CATEGORIES if protocol == "stp3" else VEHICLE_CATEGORIES
+
+
+def gt_arrays(samples: Sequence[PlanningSample]) -> tuple[np.ndarray, np.ndarray]:
+    """-> (future [B, 6, 2] float64, mask [B, 6] bool)."""
+    fut = np.array([s.future for s in samples], dtype=np.float64).reshape(len(samples), N_FUTURE, 2)
+    mask = np.array([s.future_mask for s in samples], dtype=bool).reshape(len(samples), N_FUTURE)
+    return fut, mask
+
+
+def agent_arrays(samples: Sequence[PlanningSample], categories: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Agents of `categories`, padded per sample -> (boxes [B, A, 6, 5] = x, y, yaw, length, width; present [B, A, 6])."""
+    cats = set(categories)
+    nan3 = (np.nan, np.nan, np.nan)
+    rows: list = []  # one [6, 3] future per kept agent, flattened at the end (one np.array call, not 120k)
+    sizes: list = []
+    owner: list[int] = []
+    slot: list[int] = []
+    for b, s in enumerate(samples):
+        k = 0
+        for a in s.agents:
+            if a.category not in cats:
+                continue
+            rows.extend(nan3 if f is None else f for f in a.future)
+            sizes.append(a.size)
+            owner.append(b)
+            slot.append(k)
+            k += 1
+    n_a = max(slot, default=-1) + 1
+    boxes = np.full((len(samples), n_a, N_FUTURE, 5), np.nan)
+    if owner:
+        fut = np.array(rows, dtype=np.float64).reshape(-1, N_FUTURE, 3)
+        size = np.array(sizes, dtype=np.float64).reshape(-1, 1, 2)
+        boxes[owner, slot, :, :3] = fut
+        boxes[owner, slot, :, 3:] = size
+    present = np.isfinite(boxes).all(-1)
+    return boxes, present
+
+
+def grid_collisions(traj: np.ndarray, boxes: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """ST-P3 box collision. traj [B, 6, 2], boxes [B, A, 6, 5], present [B, A, 6] -> [B, 6] bool."""
+    cells = shift_ego_cells(traj)  # [B, 6, 32, 2] (row, col)
+    lo, hi = cells.min(-2), cells.max(-2)  # [B, 6, 2] the (clipped) ego cell bounds
+    b0 = np.where(present[..., None], boxes, 0.0)
+    poly = agent_polygon_cells(box_corners(b0[..., 0], b0[..., 1], b0[..., 2], b0[..., 3], b0[..., 4]))  # [B,A,6,4,2]
+    plo, phi = poly.min(-2), poly.max(-2)  # [B, A, 6, 2]; cv2 never writes outside the vertices' bounding box
+    cand = present & (plo <= hi[:, None]).all(-1) & (phi >= lo[:, None]).all(-1)  # [B, A, 6]
+    bi, ai, ti = np.nonzero(cand)
+    hit = np.zeros(traj.shape[:2], dtype=bool)
+    for s in range(0, len(bi), _CHUNK):
+        b, a, t = bi[s : s + _CHUNK], ai[s : s + _CHUNK], ti[s : s + _CHUNK]
+        c, q = cells[b, t], poly[b, a, t]  # [K, 32, 2], [K, 4, 2]
+        # cv2 image coordinates: x = column, y = row.
+        any_cell = covers(c[..., 1], c[..., 0], q[..., 1], q[..., 0]).any(-1)  # [K]
+        np.logical_or.at(hit, (b, t), any_cell)
+    return hit
+
+
+def ego_headings(traj: np.ndarray) -> np.ndarray:
+    """traj [B, 6, 2] -> yaw [B, 6] from the waypoint deltas (start: the origin, heading 0 = forward)."""
+    prev_pt = np.zeros(traj.shape[:1] + (2,))
+    yaw = np.zeros(traj.shape[:2])
+    prev_yaw = np.zeros(traj.shape[:1])
+    for t in range(traj.shape[1]):  # 6 steps; each vectorised over the batch
+        d = traj[:, t] - prev_pt
+        moved = np.hypot(d[:, 0], d[:, 1]) >= HEADING_MIN_STEP
+        prev_yaw = np.where(moved, np.arctan2(d[:, 1], d[:, 0]), prev_yaw)
+        yaw[:, t] = prev_yaw
+        prev_pt = np.where(moved[:, None], traj[:, t], prev_pt)
+    return yaw
+
+
+def polygon_collisions(traj: np.ndarray, boxes: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Exact rotated-box intersection. traj [B, 6, 2], boxes [B, A, 6, 5], present [B, A, 6] -> [B, 6] bool."""
+    yaw = ego_headings(traj)  # [B, 6]
+    cx = traj[..., 0] + EGO_FORWARD_OFFSET * np.cos(yaw)
+    cy = traj[..., 1] + EGO_FORWARD_OFFSET * np.sin(yaw)
+    ego = box_corners(cx, cy, yaw, np.full_like(cx, EGO_LENGTH), np.full_like(cx, EGO_WIDTH))  # [B, 6, 4, 2]
+    b0 = np.where(present[..., None], boxes, 0.0)
+    reach = np.hypot(EGO_LENGTH, EGO_WIDTH) / 2 + np.hypot(b0[..., 3], b0[..., 4]) / 2  # [B, A, 6]
+    dist = np.hypot(b0[..., 0] - cx[:, None], b0[..., 1] - cy[:, None])
+    bi, ai, ti = np.nonzero(present & (dist <= reach))
+    hit = np.zeros(traj.shape[:2], dtype=bool)
+    if len(bi):
+        agent = box_corners(*(b0[bi, ai, ti, k] for k in range(5)))  # [K, 4, 2]
+        touch = shapely.intersects(shapely.polygons(ego[bi, ti]), shapely.polygons(agent))
+        np.logical_or.at(hit, (bi, ti), touch)
+    return hit
+
+
+def _reduce(per_step: np.ndarray, protocol: str) -> dict[str, float | None]:
+    """per_step [6] (nan where no sample counted) -> {1s, 2s, 3s, avg}; None where nothing was counted."""
+    out: dict[str, float | None] = {}
+    for name, k in HORIZONS:
+        vals = per_step[:k] if protocol == "stp3" else per_step[k - 1 : k]
+        vals = vals[np.isfinite(vals)]
+        out[name] = float(vals.mean()) if len(vals) else None
+    cols = [out[n] for n, _ in HORIZONS]
+    out["avg"] = float(np.mean(cols)) if all(v is not None for v in cols) else None
+    return out
+
+
+def planning_metrics(
+    pred: np.ndarray,
+    pred_ok: np.ndarray,
+    samples: Sequence[PlanningSample],
+    protocol: str = "stp3",
+    collision: str = "grid",
+) -> dict:
+    """pred [B, 6, 2] (ego frame, m), pred_ok [B] bool (False: the prediction failed; excluded, counted).
+
+    -> {"l2": {1s, 2s, 3s, avg} m, "collision": {...} %, "l2_per_step": [6], "collision_per_step": [6],
+        "counted_per_step": [6] ints, "failures": int}
+    """
+    if collision not in COLLISION_MODES:
+        raise ValueError(f"collision mode {collision!r} is not one of {list(COLLISION_MODES)}")
+    cats = protocol_categories(protocol)
+    pred = np.asarray(pred, dtype=np.float64).reshape(len(samples), N_FUTURE, 2)
+    pred_ok = np.asarray(pred_ok, dtype=bool).reshape(len(samples))
+    gt, mask = gt_arrays(samples)
+    counted = mask & pred_ok[:, None]  # [B, 6]
+    pred = np.where(pred_ok[:, None, None], pred, gt)  # failed rows are never counted; keep them finite
+    l2 = np.hypot(*(pred - gt).transpose(2, 0, 1))  # [B, 6]
+    boxes, present = agent_arrays(samples, cats)
+    collide = grid_collisions if collision == "grid" else polygon_collisions
+    pred_hit = collide(pred, boxes, present)
+    gt_hit = collide(gt, boxes, present)
+    col = pred_hit & ~gt_hit  # a step where the GT box already overlaps an agent cannot count as a collision
+    n_t = counted.sum(0)  # [6]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l2_t = np.where(n_t > 0, (l2 * counted).sum(0) / n_t, np.nan)
+        col_t = np.where(n_t > 0, 100.0 * (col & counted).sum(0) / n_t, np.nan)
+    return {
+        "l2": _reduce(l2_t, protocol),
+        "collision": _reduce(col_t, protocol),
+        "l2_per_step": [None if not np.isfinite(v) else float(v) for v in l2_t],
+        "collision_per_step": [None if not np.isfinite(v) else float(v) for v in col_t],
+        "counted_per_step": [int(v) for v in n_t],
+        "failures": int((~pred_ok).sum()),
+    }

@@ -1,0 +1,210 @@
+"""The four GRPO rewards of Drive-R1 and their weighted sum. Batch API: lists in, one float64 per completion out.
+
+    trajectory   R = 2 e^{-d} / (1 + e^{-d})  in [0, 1]; 0 when the output does not parse
+    format       1 for exactly <think>...</think><trajectory>[6 points]</trajectory> (+ optional EOS), else 0
+    meta_action  0.5 [lateral matches] + 0.5 [longitudinal matches]  in [0, 1]
+    repetition   -(0.5 * repeated-sentence fraction + 0.5 * repeated-n-gram fraction)  in [-1, 0]
+The exact definitions, constants and sources are in rewards/README.md.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, fields
+from typing import Any, Sequence
+
+import numpy as np
+
+from data.schema import LATERAL, LONGITUDINAL, PlanningSample
+from data.text import DECISION_PREFIX
+
+from .parse import Parsed, parse_output, points_array
+
+COMPONENTS = ("trajectory", "format", "repetition", "meta_action")
+REPETITION_NGRAM = 4  # words; 4-grams ignore the short stock phrases any fluent text repeats
+REPETITION_MIN_WORDS = 3  # shorter sentences ("Go.") are not counted as steps
+DISTANCES = ("stacked", "mean")
+
+
+def _as_parsed(items: Sequence[Parsed | str]) -> list[Parsed]:
+    return [p if isinstance(p, Parsed) else parse_output(p) for p in items]
+
+
+def _gt(samples: Sequence[PlanningSample]) -> tuple[np.ndarray, np.ndarray]:
+    """-> (future [B, 6, 2], mask [B, 6] float)."""
+    fut = np.array([s.future for s in samples], dtype=np.float64).reshape(len(samples), -1, 2)
+    mask = np.array([s.future_mask for s in samples], dtype=np.float64).reshape(len(samples), -1)
+    return fut, mask
+
+
+def trajectory_distance(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, mode: str = "stacked") -> np.ndarray:
+    """pred, gt [B, 6, 2], mask [B, 6] -> d [B].
+
+    stacked: || (pred - gt) * mask ||_2 over all 12 coordinates (the paper's ||tau_hat - tau||_2).
+    mean:    the mean over valid steps of the per-waypoint Euclidean error (ADE). No valid step -> d = 0.
+    """
+    if mode not in DISTANCES:
+        raise ValueError(f"trajectory distance mode {mode!r} is not one of {list(DISTANCES)}")
+    per_step_sq = ((pred - gt) ** 2).sum(-1) * mask  # [B, 6]
+    if mode == "stacked":
+        return np.sqrt(per_step_sq.sum(-1))
+    return np.sqrt(per_step_sq).sum(-1) / np.maximum(mask.sum(-1), 1.0)
+
+
+def trajectory_reward(
+    parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample], mode: str = "stacked"
+) -> np.ndarray:
+    """[B] in [0, 1]: 2 e^{-d} / (1 + e^{-d}); 1 at d = 0, 0.538 at d = 1, 0 when parsing failed."""
+    pred, ok = points_array(_as_parsed(parsed))
+    gt, mask = _gt(samples)
+    d = trajectory_distance(pred, gt, mask, mode)
+    e = np.exp(-d)  # d >= 0, so no overflow; underflow to 0 is the right limit
+    return np.where(ok, 2.0 * e / (1.0 + e), 0.0)
+
+
+def format_reward(items: Sequence[Parsed | str], require_think: bool = True) -> np.ndarray:
+    """[B] in {0, 1}. require_think=True: `<think>` (non-blank) `</think>` `<trajectory>[6 points]</trajectory>`;
+    False (no-CoT models): `<trajectory>[6 points]</trajectory>` alone. Whitespace between the blocks and one
+    trailing EOS are allowed; any other text outside the tags scores 0."""
+    out = np.zeros(len(items))
+    for i, p in enumerate(_as_parsed(items)):
+        has_think = p.think is not None and p.think.strip() != ""
+        out[i] = float(p.ok and p.exact and (has_think if require_think else p.think is None))
+    return out
+
+
+def _phrase_re(vocab: Sequence[str]) -> re.Pattern:
+    # Longest phrases first so "left lane change" is not read as "left"; \s+ tolerates any spacing.
+    alts = sorted(vocab, key=len, reverse=True)
+    return re.compile(r"\b(" + "|".join(r"\s+".join(map(re.escape, v.split())) for v in alts) + r")\b", re.I)
+
+
+_LAT_RE, _LON_RE = _phrase_re(LATERAL), _phrase_re(LONGITUDINAL)
+# "Meta-action:" also matches "meta action :", "META-ACTION:"; then "{lateral}, {longitudinal}" up to '.' or EOL.
+_DECISION_RE = re.compile(
+    r"[\s-]*".join(map(re.escape, re.split(r"[\s-]+", DECISION_PREFIX.rstrip(":"))))
+    + r"\s*:\s*([^,\n]*?)\s*,\s*([^.\n]*)",
+    re.I,
+)
+
+
+def _norm(phrase: str) -> str:
+    return " ".join(phrase.lower().split())
+
+
+def parse_meta_action(think: str | None) -> tuple[str | None, str | None]:
+    """(lateral, longitudinal) stated in the reasoning, each None when not found.
+
+    The last decision line `Meta-action: {lateral}, {longitudinal}.` wins (case and spacing free). A component the
+    line lacks, or states outside the vocabulary, falls back to the LAST vocabulary phrase anywhere in the think text.
+    """
+    if not think:
+        return None, None
+    lat = lon = None
+    lines = _DECISION_RE.findall(think)
+    if lines:
+        a, b = _norm(lines[-1][0]), _norm(lines[-1][1])
+        lat = a if a in LATERAL else None
+        lon = b if b in LONGITUDINAL else None
+    if lat is None:
+        m = _LAT_RE.findall(think)
+        lat = _norm(m[-1]) if m else None
+    if lon is None:
+        m = _LON_RE.findall(think)
+        lon = _norm(m[-1]) if m else None
+    return lat, lon
+
+
+def meta_action_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample]) -> np.ndarray:
+    """[B] in {0, 0.5, 1}: 0.5 per matching component; no reasoning scores 0."""
+    out = np.zeros(len(samples))
+    for i, (p, s) in enumerate(zip(_as_parsed(parsed), samples)):
+        lat, lon = parse_meta_action(p.think)
+        out[i] = 0.5 * (lat == s.meta_action["lateral"]) + 0.5 * (lon == s.meta_action["longitudinal"])
+    return out
+
+
+_SENT_SPLIT = re.compile(r"[!?;\n]+|\.(?![0-9])")  # a '.' inside 2.5 does not end a sentence
+_WORD = re.compile(r"[^\W_]+")
+
+
+def repetition_score(think: str | None, n: int = REPETITION_NGRAM) -> float:
+    """In [0, 1]: 0.5 * (repeated sentences / sentences) + 0.5 * (1 - distinct n-grams / n-grams)."""
+    if not think:
+        return 0.0
+    sents = [" ".join(_WORD.findall(s.lower())) for s in _SENT_SPLIT.split(think)]
+    sents = [s for s in sents if s.count(" ") + 1 >= REPETITION_MIN_WORDS]
+    sent_rep = (len(sents) - len(set(sents))) / len(sents) if sents else 0.0
+    words = _WORD.findall(think.lower())
+    total = len(words) - n + 1
+    ngram_rep = 1.0 - len(set(zip(*(words[k:] for k in range(n))))) / total if total > 0 else 0.0
+    return 0.5 * sent_rep + 0.5 * ngram_rep
+
+
+def repetition_penalty(parsed: Sequence[Parsed | str], n: int = REPETITION_NGRAM) -> np.ndarray:
+    """[B] in [-1, 0]: minus `repetition_score` of the think text (0 without reasoning)."""
+    return np.array([-repetition_score(p.think, n) for p in _as_parsed(parsed)], dtype=np.float64)
+
+
+@dataclass
+class RewardConfig:
+    """Which components enter the GRPO reward and with what weight. Defaults: the paper's T+F+R+M, weight 1."""
+
+    trajectory: bool = True  # T: 2e^{-d}/(1+e^{-d})
+    format: bool = True  # F: exact <think></think><trajectory></trajectory> structure
+    repetition: bool = True  # R: penalty in [-1, 0] on repeated reasoning
+    meta_action: bool = True  # M: 0.5 lateral + 0.5 longitudinal
+    w_trajectory: float = 1.0
+    w_format: float = 1.0
+    w_repetition: float = 1.0
+    w_meta_action: float = 1.0
+    distance: str = "stacked"  # 'stacked' (paper) | 'mean' (per-waypoint mean)
+    require_think: bool = True  # False for no-CoT models: format wants the trajectory alone
+    repetition_ngram: int = REPETITION_NGRAM  # n of the repeated-n-gram term
+
+    def __post_init__(self) -> None:
+        if self.distance not in DISTANCES:
+            raise ValueError(f"reward config: distance {self.distance!r} is not one of {list(DISTANCES)}")
+        if self.repetition_ngram < 1:
+            raise ValueError(f"reward config: repetition_ngram must be >= 1, got {self.repetition_ngram}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RewardConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"reward config: unknown key(s) {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+    def weights(self) -> dict[str, float]:
+        """Weight per component, 0 where disabled."""
+        return {c: float(getattr(self, f"w_{c}")) if getattr(self, c) else 0.0 for c in COMPONENTS}
+
+
+# The paper's ablation rows as configurations.
+ABLATIONS = {
+    "T&F": RewardConfig(repetition=False, meta_action=False),
+    "T&F+R": RewardConfig(meta_action=False),
+    "T&F+R+M": RewardConfig(),
+}
+
+
+def compute_rewards(
+    texts: Sequence[str | Parsed], samples: Sequence[PlanningSample], cfg: RewardConfig | None = None
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """-> (total [B], {component: [B]}). Every component is computed (for logging); disabled ones weigh 0."""
+    cfg = cfg or RewardConfig()
+    if len(texts) != len(samples):
+        raise ValueError(f"compute_rewards: {len(texts)} completions but {len(samples)} samples")
+    parsed = _as_parsed(texts)
+    comps = {
+        "trajectory": trajectory_reward(parsed, samples, cfg.distance),
+        "format": format_reward(parsed, cfg.require_think),
+        "repetition": repetition_penalty(parsed, cfg.repetition_ngram),
+        "meta_action": meta_action_reward(parsed, samples),
+    }
+    total = np.zeros(len(samples))
+    for c, w in cfg.weights().items():
+        if w:
+            total = total + w * comps[c]
+    return total, comps
