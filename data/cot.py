@@ -1,0 +1,246 @@
+"""RP-CoT and stage-1 QA written from scene facts (see `data.world.generate.scene_facts` for the keys).
+
+The long CoT walks the five domains in order, one labelled sentence each (LONG_LABELS), and ends with the decision
+line from `data.text.format_decision`. The short CoT is one sentence naming the decisive cue plus the decision line.
+Both say the visual fact the decision hinges on ("the light ahead is red"), so the text is right only when the image
+was read. Phrasings are drawn with the caller's seeded generator, so a seed fixes the text.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .text import format_decision
+
+LONG_LABELS = ("Traffic knowledge:", "Element recognition:", "Traffic graph:", "Target attributes:",
+               "Ego decision:")
+BRACKETS = ((10.0, "within 10 m"), (25.0, "10 to 25 m"), (50.0, "25 to 50 m"))
+FAR = "more than 50 m away"
+
+KNOWLEDGE = {
+    "red_light": ["A red light means stopping before the stop line.", "At a red signal traffic must wait at the line."],
+    "red_wait": ["A red light means staying behind the stop line.", "At a red signal traffic must wait at the line."],
+    "yellow_stop": ["A yellow light means stop if that can be done safely.",
+                    "Yellow warns that red follows; stop when there is room."],
+    "yellow_go": ["A yellow light may be passed when it is too late to stop safely.",
+                  "Yellow means stop unless too close to stop safely."],
+    "green_light": ["A green light allows driving on through the junction.", "Green means the junction may be crossed."],
+    "green_start": ["A green light allows pulling away from the stop line.", "Green means waiting traffic may go."],
+    "turn": ["A green light allows the turn; turns need a low speed.", "Turning at a junction calls for a slow speed."],
+    "pedestrian": ["Pedestrians on the road have priority.", "A driver must yield to people crossing the road."],
+    "blocked_change": ["A stopped vehicle in the lane is passed by changing to a free lane.",
+                       "An obstacle in the lane calls for a lane change when the next lane is free."],
+    "blocked_stop": ["A stopped vehicle in the lane must be waited behind if no lane is free.",
+                     "With the lane blocked and no free lane, stop behind the obstacle."],
+    "lead_brake": ["Brake lights ahead mean the gap is closing; brake in time.",
+                   "When the vehicle ahead brakes, slow down to keep a safe gap."],
+    "lead_follow": ["Keep a safe time gap to the vehicle ahead.", "Following traffic means matching its speed."],
+    "curve": ["Speed and steering must follow the bend of the road.", "In a bend, follow the lane and keep speed safe."],
+    "command_change": ["Change lanes only into a free lane.", "A lane change needs a clear gap in the next lane."],
+    "free": ["On a clear road, hold the lane and a steady speed.", "With nothing ahead, keep the lane and speed."],
+}
+
+
+def distance_bracket(d: float | None) -> str:
+    if d is None:
+        return FAR
+    for hi, name in BRACKETS:
+        if d < hi:
+            return name
+    return FAR
+
+
+def _pick(rng: np.random.Generator, options: list[str]) -> str:
+    return options[int(rng.integers(len(options)))]
+
+
+def _cue_sentence(f: dict[str, Any], rng: np.random.Generator) -> str:
+    """The decisive visual fact, stated plainly."""
+    cue, light, ped, lead, blk = f["cue"], f["light"], f["pedestrian"], f["lead"], f["blocked"]
+    if light is not None and cue in ("red_light", "red_wait", "yellow_stop", "yellow_go", "green_light",
+                                     "green_start", "turn"):
+        base = _pick(rng, ["the light ahead is {c}", "the traffic light shows {c}", "a {c} light is ahead"])
+        s = base.format(c=light["state"])
+        if cue == "turn":
+            s += f" and the route turns {f['command'].lower()}"
+        return s
+    if cue == "pedestrian" and ped is not None:
+        return _pick(rng, ["a pedestrian is crossing {side}", "a pedestrian is in the road {side}"]).format(
+            side=ped["side"])
+    if cue.startswith("blocked") and blk is not None:
+        cat = blk["category"].replace("_", " ")
+        return _pick(rng, ["a stopped {c} blocks my lane", "my lane is blocked by a stopped {c}"]).format(c=cat)
+    if cue == "lead_brake" and lead is not None:
+        return _pick(rng, ["the {c} ahead is braking", "the {c} ahead shows brake lights"]).format(
+            c=lead["category"])
+    if cue == "lead_follow" and lead is not None:
+        return _pick(rng, ["a {c} is ahead in my lane", "I am following a {c}"]).format(c=lead["category"])
+    if cue == "curve":
+        return _pick(rng, ["the road bends {b} ahead", "a {b} bend is ahead"]).format(b=f["bend"])
+    if cue == "command_change":
+        return "the mission asks for a lane change and the next lane is free"
+    return _pick(rng, ["the road ahead is clear", "nothing blocks my lane"])
+
+
+def _decision_phrase(f: dict[str, Any]) -> str:
+    meta, cue = f["meta_action"], f["cue"]
+    lon = {"accelerate": "speed up", "keep speed": "keep my speed", "decelerate": "slow down",
+           "stop": "stay stopped"}[meta["longitudinal"]]
+    if meta["longitudinal"] == "decelerate" and cue in ("red_light", "yellow_stop", "pedestrian", "blocked_stop"):
+        lon = "slow down to stop"
+    lat = meta["lateral"]
+    if lat == "straight":
+        if f["lane_change"]:
+            return f"{lon} and start moving to the {'left' if f['lane_change'] > 0 else 'right'} lane"
+        return f"{lon} and hold my lane" if f["bend"] == "straight" else f"{lon} and follow the bend"
+    return f"{lon} and make a {lat}"
+
+
+def _elements(f: dict[str, Any], rng: np.random.Generator) -> str:
+    items = []
+    if f["light"] is not None:
+        items.append(f"a {f['light']['state']} light")
+    if f["pedestrian"] is not None:
+        items.append("a pedestrian in the road")
+    if f["blocked"] is not None:
+        items.append(f"a stopped {f['blocked']['category'].replace('_', ' ')}")
+    if f["lead"] is not None:
+        items.append(f"a {f['lead']['category']} ahead")
+    if f["pavement_pedestrians"]:
+        items.append("people on the pavement")
+    if not items:
+        return _pick(rng, ["No vehicles or lights ahead in my lane.", "Only the empty road ahead."])
+    return _pick(rng, ["I see ", "Visible: "]) + ", ".join(items[:4]) + "."
+
+
+def _graph(f: dict[str, Any]) -> str:
+    n, e = f["lanes"]["count"], f["lanes"]["ego_from_right"]
+    pos = "the only lane" if n == 1 else ("the right lane" if e == 1 else ("the left lane" if e == n else "a middle lane"))
+    s = f"{n} lane{'s' if n > 1 else ''} my way, I am in {pos}"
+    if f["intersection"] is not None:
+        s += ", a junction ahead"
+    elif f["bend"] != "straight":
+        s += f", the road bends {f['bend']}"
+    if f["blocked"] is not None:
+        s += ", my lane is blocked"
+    return s[0].upper() + s[1:] + "."
+
+
+def _targets(f: dict[str, Any]) -> str:
+    parts = []
+    if f["light"] is not None:
+        parts.append(f"stop line {distance_bracket(f['light']['distance'])} ahead")
+    if f["pedestrian"] is not None:
+        parts.append(f"pedestrian {distance_bracket(f['pedestrian']['distance'])} ahead {f['pedestrian']['side']}")
+    if f["blocked"] is not None:
+        parts.append(f"obstacle {distance_bracket(f['blocked']['distance'])} ahead")
+    if f["lead"] is not None:
+        lead = f["lead"]
+        state = "stopped" if lead["stopped"] else ("braking" if lead["braking"] else "moving steadily")
+        parts.append(f"lead {lead['category']} {distance_bracket(lead['distance'])} ahead, {state}")
+    if not parts:
+        return "No target needs a reaction."
+    s = "; ".join(parts[:2])
+    return s[0].upper() + s[1:] + "."
+
+
+def long_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
+    """Five labelled domain sentences in LONG_LABELS order, then the decision line."""
+    know = _pick(rng, KNOWLEDGE[f["cue"]])
+    cue = _cue_sentence(f, rng)
+    decide = f"{cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}."
+    body = [know, _elements(f, rng), _graph(f), _targets(f), decide]
+    return " ".join(f"{label} {text}" for label, text in zip(LONG_LABELS, body)) + " " + format_decision(
+        f["meta_action"])
+
+
+def short_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
+    cue = _cue_sentence(f, rng)
+    return f"{cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}. {format_decision(f['meta_action'])}"
+
+
+def _qa_light(f, rng):
+    q = _pick(rng, ["What colour is the traffic light ahead?", "Which signal does the traffic light show?",
+                    "Is the light ahead red, yellow or green?"])
+    a = f"It is {f['light']['state']}." if f["light"] else "There is no traffic light ahead."
+    return "element recognition", q, a
+
+
+def _qa_ped(f, rng):
+    q = _pick(rng, ["Is there a pedestrian in the road?", "Is anyone walking on the road ahead?",
+                    "Does a pedestrian block the way ahead?"])
+    p = f["pedestrian"]
+    a = f"Yes, {distance_bracket(p['distance'])} ahead {p['side']}." if p else "No, the road is free of pedestrians."
+    return "element recognition", q, a
+
+
+def _qa_lead(f, rng):
+    q = _pick(rng, ["How far ahead is the vehicle in your lane?", "What is the distance to the lead vehicle?",
+                    "How big is the gap to the car in front?"])
+    lead = f["lead"]
+    if lead is None:
+        return "target attributes", q, "There is no vehicle ahead in my lane."
+    return "target attributes", q, f"It is {distance_bracket(lead['distance'])} ahead."
+
+
+def _qa_braking(f, rng):
+    q = _pick(rng, ["Is the vehicle ahead braking?", "Are the brake lights of the lead vehicle on?"])
+    lead = f["lead"]
+    return "target attributes", q, ("Yes, its brake lights are on." if lead["braking"] else "No, it is not braking.")
+
+
+def _qa_blocked(f, rng):
+    q = _pick(rng, ["Is your lane blocked ahead?", "Is there a stopped obstacle in your lane?",
+                    "Can you continue in your lane?"])
+    b = f["blocked"]
+    yes = q != "Can you continue in your lane?"
+    if b:
+        cat = b["category"].replace("_", " ")
+        a = (f"Yes, a stopped {cat} {distance_bracket(b['distance'])} ahead." if yes
+             else f"No, a stopped {cat} blocks it.")
+    else:
+        a = "No, the lane is clear." if yes else "Yes, the lane is clear."
+    return "traffic graph", q, a
+
+
+def _qa_bend(f, rng):
+    q = _pick(rng, ["Which way does the road bend ahead?", "Does the road ahead curve?", "Is the road ahead straight?"])
+    a = "It runs straight." if f["bend"] == "straight" else f"It bends to the {f['bend']}."
+    return "traffic graph", q, a
+
+
+def _qa_knowledge(f, rng):
+    q = _pick(rng, ["What rule applies to the situation ahead?", "Which traffic rule matters here?"])
+    return "traffic knowledge", q, _pick(rng, KNOWLEDGE[f["cue"]])
+
+
+def _qa_decision(f, rng):
+    q = _pick(rng, ["What should the ego vehicle do next?", "What is the right action now?"])
+    return "ego decision", q, f"{_decision_phrase(f)[0].upper()}{_decision_phrase(f)[1:]}. {format_decision(f['meta_action'])}"
+
+
+def qa_pairs(f: dict[str, Any], rng: np.random.Generator) -> list[dict[str, str]]:
+    """4-6 QA pairs: the questions about the decisive cue first, then a seeded pick of the others."""
+    cue = f["cue"]
+    first = []
+    if f["light"] is not None:
+        first.append(_qa_light)
+    if cue == "pedestrian":
+        first.append(_qa_ped)
+    if cue.startswith("blocked"):
+        first.append(_qa_blocked)
+    if f["lead"] is not None:
+        first += [_qa_lead, _qa_braking]
+    if cue == "curve":
+        first.append(_qa_bend)
+    rest = [g for g in (_qa_light, _qa_ped, _qa_lead, _qa_blocked, _qa_bend, _qa_knowledge) if g not in first]
+    order = [rest[i] for i in rng.permutation(len(rest))]
+    n = int(rng.integers(3, 5))  # plus the decision question: 4-5 pairs
+    chosen = (first + order)[:n] + [_qa_decision]
+    out = []
+    for gen in chosen:
+        domain, q, a = gen(f, rng)
+        out.append({"domain": domain, "q": q, "a": a})
+    return out
