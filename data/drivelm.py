@@ -16,8 +16,9 @@ the nuScenes tables), with its QA as `qa` entries. Domains (data.schema.QA_DOMAI
   prediction -> target attributes     (what the objects will do)
   planning   -> ego decision          (what the ego should do about them)
   behavior   -> ego decision          (the ego's own motion)
-DriveLM's graph links (C, con_up, con_down, cluster, layer) and key_object_infos are not carried over: the schema
-has no place for them. Object tags such as <c1,CAM_BACK,1088.3,497.5> stay in the text as DriveLM wrote them.
+DriveLM's graph links (C, con_up, con_down, cluster, layer), key_object_infos and scene_description are not
+kept: the schema has no place for them. Object tags such as <c1,CAM_BACK,1088.3,497.5> stay in the text as
+DriveLM wrote them.
 
 A key frame whose sample token is not in the nuScenes sample table (DriveLM built on another version) is skipped
 with one warning line giving the count and the first token; if none are found it is an error. A key frame listed
@@ -119,7 +120,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--json", required=True, help="DriveLM-nuScenes QA file, e.g. v1_1_train_nus.json")
     ap.add_argument("--nuscenes", required=True, help="nuScenes dataroot (holds v1.0-*/ and samples/)")
     ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--version", choices=VERSIONS, help="nuScenes version; default: trainval if present, else mini")
+    ap.add_argument("--version", choices=VERSIONS,
+                    help="nuScenes version; default: trainval if present, else mini")
     ap.add_argument("--name", help="output file stem; default: the JSON file's stem")
     ap.add_argument("--all-cameras", action="store_true", help="all six cameras instead of CAM_FRONT")
     ap.add_argument("--skip-image-check", action="store_true", help="do not require the image files to exist")

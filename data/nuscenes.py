@@ -10,25 +10,28 @@ Choices, each one a place where converters in the wild differ:
   y left. Global points go through the full inverse rotation R^T (p - t); quaternions are [w, x, y, z].
 - Steps are keyframes (2 Hz): history = keyframes i-4 .. i-1 (oldest first), future = i+1 .. i+6, as ST-P3 and
   UniAD count them, whatever the exact microsecond gaps.
-- Scene end: missing future points are [0, 0] with future_mask 0. Scene start: missing history points repeat the
-  earliest available past point; with no past keyframe at all they are [0, 0] (the current position). No keyframe is
-  ever dropped.
+- Scene end: missing future points are [0, 0] with future_mask 0. Scene start: missing history points repeat
+  the earliest available past point; with no past keyframe at all they are [0, 0] (the current position). No
+  keyframe is ever dropped.
 - Ego status: from `can_bus/{scene}_pose.json` when `can_bus/` exists, using the LAST message at or before the
   keyframe timestamp (never the next one: that would read the future): speed = vel[0] (signed, forward), accel =
   accel[0], yaw_rate = rotation_rate[2]. A message older than CAN_MAX_AGE_US, or a scene without a CAN file, falls
   back to finite differences of keyframe poses: speed = forward component (along the heading at k) of
   (p_k - p_{k-1}) / dt, accel = speed difference over dt, yaw_rate = wrapped yaw difference over dt. These look
-  backward; only the first keyframe of a scene, which has no past, uses the next keyframe instead.
-- Agents: annotations whose category starts with `vehicle.` or `human.`, mapped by CATEGORY_MAP (police car -> car,
-  ambulance -> truck, every human.pedestrian.* -> pedestrian). size = [length, width] (nuScenes stores [w, l, h]).
-  An agent's future at step k is the same instance's annotation in keyframe i+k, or None when it is not annotated
-  there or the scene has ended.
+  backward; only the first keyframe of a scene, which has no past, uses the next keyframe instead (so accel is
+  ~0 at the first two keyframes, and a one-keyframe scene gets zeros). Backward differences lag half a step.
+- Agents: annotations whose category starts with `vehicle.` or `human.`, mapped by CATEGORY_MAP (police car
+  -> car, ambulance -> truck, every human.pedestrian.* -> pedestrian; names it lacks, such as vehicle.ego, are
+  skipped). size = [length, width] (nuScenes stores [w, l, h]). An agent's future at step k is the same
+  instance's annotation in keyframe i+k (matched by instance, so an occluded step is None instead of shifting
+  the rest), or None after the scene ends.
 - Images: `path` is os.path.relpath from the output directory to the nuScenes file, so no image is copied; moving
   the output directory or the dataroot breaks the links (re-run the converter). CAM_FRONT by default, the six
   cameras with --all-cameras.
-- Splits: v1.0-mini uses the devkit's mini_train (8 scenes) and mini_val (scene-0103, scene-0916). The v1.0-trainval
-  train/val lists (700/150 scenes, nuscenes-devkit `python-sdk/nuscenes/utils/splits.py`) are not bundled: pass
-  them with --scenes FILE, one scene name per line.
+- Splits: v1.0-mini uses the devkit's mini_train (8 scenes) and mini_val (scene-0103, scene-0916). The
+  v1.0-trainval train/val lists (700 / 150 scenes: `train` and `val` in nuscenes-devkit
+  `python-sdk/nuscenes/utils/splits.py`) are not bundled; pass them with --scenes FILE, one scene name per
+  line (`#` starts a comment). --scenes also overrides the mini lists; --split then only names the output.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .meta_action import derive_command, derive_meta_action
-from .quaternion import EgoFrame, wrap_angle
+from .quaternion import EgoFrame, quat_to_matrix, wrap_angle
 from .schema import N_FUTURE, N_HISTORY, Agent, DataError, PlanningSample, atomic_write_text, write_jsonl
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
@@ -119,7 +122,8 @@ class Table:
     def vec(self, rec: dict, name: str, n: int) -> list[float]:
         v = self.field(rec, name)
         if not isinstance(v, list) or len(v) != n or not all(_finite(c) for c in v):
-            raise DataError(f"{self.path}: record {rec['token']!r}: field {name!r}: expected {n} numbers, got {v!r}")
+            raise DataError(f"{self.path}: record {rec['token']!r}: field {name!r}: expected {n} numbers, "
+                            f"got {v!r}")
         return [float(c) for c in v]
 
     def num(self, rec: dict, name: str) -> float:
@@ -149,7 +153,8 @@ class NuScenesDB:
         for rec in sd.rows.values():
             if not sd.field(rec, "is_key_frame"):
                 continue
-            calib = cs.get(sd.field(rec, "calibrated_sensor_token"), f"sample_data {rec['token']}.calibrated_sensor_token")
+            calib = cs.get(sd.field(rec, "calibrated_sensor_token"),
+                           f"sample_data {rec['token']}.calibrated_sensor_token")
             sens = sensor.get(cs.field(calib, "sensor_token"), f"calibrated_sensor {calib['token']}.sensor_token")
             s_tok = sd.field(rec, "sample_token")
             sample.get(s_tok, f"sample_data {rec['token']}.sample_token")
@@ -182,7 +187,8 @@ class NuScenesDB:
     def keyframe_record(self, sample_token: str, channel: str) -> dict:
         rec = self.keyframe_data.get(sample_token, {}).get(channel)
         if rec is None:
-            raise DataError(f"{self.t['sample_data'].path}: sample {sample_token!r} has no key-frame {channel} data")
+            raise DataError(f"{self.t['sample_data'].path}: sample {sample_token!r} has no key-frame {channel} "
+                            "data")
         return rec
 
     def ego_pose(self, sample_token: str) -> tuple[EgoFrame, float]:
@@ -191,7 +197,8 @@ class NuScenesDB:
         channel = next((c for c in POSE_CHANNELS if c in have), POSE_CHANNELS[0])
         sd = self.keyframe_record(sample_token, channel)
         poses = self.t["ego_pose"]
-        pose = poses.get(self.t["sample_data"].field(sd, "ego_pose_token"), f"sample_data {sd['token']}.ego_pose_token")
+        pose = poses.get(self.t["sample_data"].field(sd, "ego_pose_token"),
+                         f"sample_data {sd['token']}.ego_pose_token")
         frame = EgoFrame(poses.vec(pose, "translation", 3), _unit(poses, pose))
         return frame, poses.num(pose, "timestamp")
 
@@ -231,7 +238,8 @@ class CanBus:
                 for i, m in enumerate(msgs):
                     for k in self.FIELDS:
                         v = m.get(k) if isinstance(m, dict) else None
-                        ok = _finite(v) if k == "utime" else isinstance(v, list) and len(v) == 3 and all(map(_finite, v))
+                        vec3 = isinstance(v, list) and len(v) == 3 and all(map(_finite, v))
+                        ok = _finite(v) if k == "utime" else vec3
                         if not ok:
                             raise DataError(f"{path}: message {i}: field {k!r}: missing or malformed, got {v!r}")
                 msgs = sorted(msgs, key=lambda m: m["utime"])
@@ -250,9 +258,17 @@ class CanBus:
         return {"speed": m["vel"][0], "accel": m["accel"][0], "yaw_rate": m["rotation_rate"][2]}
 
 
-def finite_difference_status(frames: Sequence[EgoFrame], times: Sequence[float], i: int) -> dict[str, float]:
-    """Ego status at keyframe i from keyframe poses alone (see the module docstring). times in microseconds."""
+def finite_difference_status(frames: Sequence[EgoFrame], times: Sequence[float], i: int,
+                             where: str = "ego_pose") -> dict[str, float]:
+    """Ego status at keyframe i from keyframe poses alone (see the module docstring). times in microseconds;
+    `where` names the source when two keyframes share a timestamp."""
     n = len(frames)
+
+    def dt(a: int, b: int) -> float:
+        d = (times[b] - times[a]) * 1e-6
+        if not d > 0:
+            raise DataError(f"{where}: keyframe timestamps {times[a]:.0f} and {times[b]:.0f} are not increasing")
+        return d
 
     def pair(k: int) -> tuple[int, int] | None:  # the step used for quantities at k: backward, else forward
         if k >= 1:
@@ -266,7 +282,7 @@ def finite_difference_status(frames: Sequence[EgoFrame], times: Sequence[float],
         a, b = p
         d = frames[b].t[:2] - frames[a].t[:2]
         heading = np.array([math.cos(frames[k].yaw), math.sin(frames[k].yaw)])
-        return float(d @ heading) / _dt(times, a, b)
+        return float(d @ heading) / dt(a, b)
 
     p = pair(i)
     if p is None:
@@ -274,16 +290,9 @@ def finite_difference_status(frames: Sequence[EgoFrame], times: Sequence[float],
     a, b = p
     return {
         "speed": speed(i),
-        "accel": (speed(b) - speed(a)) / _dt(times, a, b),
-        "yaw_rate": wrap_angle(frames[b].yaw - frames[a].yaw) / _dt(times, a, b),
+        "accel": (speed(b) - speed(a)) / dt(a, b),
+        "yaw_rate": wrap_angle(frames[b].yaw - frames[a].yaw) / dt(a, b),
     }
-
-
-def _dt(times: Sequence[float], a: int, b: int) -> float:
-    dt = (times[b] - times[a]) * 1e-6
-    if not dt > 0:
-        raise DataError(f"ego_pose.json: keyframe timestamps {times[a]:.0f} and {times[b]:.0f} are not increasing")
-    return dt
 
 
 def _r(v: float) -> float:
@@ -298,8 +307,18 @@ class Converter:
         self.db, self.out_dir, self.cameras, self.check_images = db, Path(out_dir), tuple(cameras), check_images
         self.can = CanBus(db.dataroot)
         self.stats = {"samples": 0, "status_can": 0, "status_fd": 0, "masked_future_points": 0, "agents": 0}
+        # Annotation token -> validated (global centre [3], heading [3]). An annotation is placed up to 7 times
+        # (as a current box and as a future of 6 earlier keyframes); kept for one scene at a time.
+        self._geom: dict[str, tuple[list[float], np.ndarray]] = {}
+        self._geom_scene = ""
+
+    def _enter(self, scene: dict) -> None:
+        if scene["token"] != self._geom_scene:
+            self._geom.clear()
+            self._geom_scene = scene["token"]
 
     def scene_samples(self, scene: dict) -> list[PlanningSample]:
+        self._enter(scene)
         keys = self.db.keyframes(scene)
         poses = [self.db.ego_pose(k) for k in keys]
         return [self._convert(scene, keys, poses, i) for i in range(len(keys))]
@@ -307,13 +326,15 @@ class Converter:
     def sample(self, sample_token: str, ref: str) -> PlanningSample:
         rec = self.db.t["sample"].get(sample_token, ref)
         scene = self.db.t["scene"].get(rec["scene_token"], f"sample {sample_token}.scene_token")
+        self._enter(scene)
         keys = self.db.keyframes(scene)
         i = keys.index(sample_token)
         poses = [self.db.ego_pose(k) for k in keys[max(0, i - N_HISTORY): i + N_FUTURE + 1]]
         lo = max(0, i - N_HISTORY)
         return self._convert(scene, keys[lo: i + N_FUTURE + 1], poses, i - lo)
 
-    def _convert(self, scene: dict, keys: list[str], poses: list[tuple[EgoFrame, float]], i: int) -> PlanningSample:
+    def _convert(self, scene: dict, keys: list[str], poses: list[tuple[EgoFrame, float]],
+                 i: int) -> PlanningSample:
         frames, times = [p[0] for p in poses], [p[1] for p in poses]
         ego = frames[i]
         n = len(keys)
@@ -332,7 +353,7 @@ class Converter:
         status = self.can.status(name, self.db.t["sample"].num(self.db.t["sample"].rows[keys[i]], "timestamp"))
         self.stats["status_can" if status is not None else "status_fd"] += 1
         if status is None:
-            status = finite_difference_status(frames, times, i)
+            status = finite_difference_status(frames, times, i, f"{self.db.t['ego_pose'].path} ({name})")
         self.stats["samples"] += 1
         self.stats["masked_future_points"] += mask.count(0)
         agents = self._agents(keys, i, ego)
@@ -355,25 +376,36 @@ class Converter:
             out.append({"camera": cam, "path": os.path.relpath(path, self.out_dir)})
         return out
 
+    def _geometry(self, ann: dict) -> tuple[list[float], np.ndarray]:
+        g = self._geom.get(ann["token"])
+        if g is None:
+            ann_t = self.db.t["sample_annotation"]
+            g = (ann_t.vec(ann, "translation", 3), quat_to_matrix(_unit(ann_t, ann))[:, 0])
+            self._geom[ann["token"]] = g
+        return g
+
     def _agents(self, keys: list[str], i: int, ego: EgoFrame) -> list[Agent]:
-        ann_t = self.db.t["sample_annotation"]
         now = self.db.anns_by_sample.get(keys[i], {})
         later = [self.db.anns_by_sample.get(keys[k], {}) if k < len(keys) else {}
                  for k in range(i + 1, i + 1 + N_FUTURE)]
-        agents = []
+        tracks = []  # (instance, category, annotation now, [annotation or None] x 6)
         for inst in sorted(now):
-            ann = now[inst]
-            cat = map_category(self.db.category(ann))
-            if cat is None:
-                continue
-            track = [ann] + [step.get(inst) for step in later]
-            have = [a for a in track if a is not None]
-            xy = ego.points(np.array([ann_t.vec(a, "translation", 3) for a in have]))  # [m, 2]
-            yaw = ego.yaws([_unit(ann_t, a) for a in have])  # [m]
-            poses = iter([_r(x), _r(y), _r(t)] for (x, y), t in zip(xy.tolist(), yaw.tolist()))
+            cat = map_category(self.db.category(now[inst]))
+            if cat is not None:
+                tracks.append((inst, cat, [now[inst]] + [step.get(inst) for step in later]))
+        present = [a for _, _, track in tracks for a in track if a is not None]
+        if not present:
+            return []
+        geom = [self._geometry(a) for a in present]
+        xy = ego.points(np.array([g[0] for g in geom]))  # [m, 2], all boxes of this sample at once
+        yaw = ego.heading_yaws(np.array([g[1] for g in geom]))  # [m]
+        poses = iter((np.round(np.column_stack([xy, yaw]), ROUND) + 0.0).tolist())  # + 0.0: no -0.0
+        agents = []
+        for inst, cat, track in tracks:
             placed = [next(poses) if a is not None else None for a in track]
-            w, length, _ = ann_t.vec(ann, "size", 3)
-            agents.append(Agent(id=inst, category=cat, size=[_r(length), _r(w)], pose=placed[0], future=placed[1:]))
+            w, length, _ = self.db.t["sample_annotation"].vec(track[0], "size", 3)
+            agents.append(Agent(id=inst, category=cat, size=[_r(length), _r(w)], pose=placed[0],
+                                future=placed[1:]))
         return agents
 
 

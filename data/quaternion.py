@@ -57,10 +57,12 @@ class EgoFrame:
 
     def yaws(self, rotations: Sequence[Sequence[float]]) -> np.ndarray:
         """[N] yaw of each global rotation [w, x, y, z] relative to the ego heading, from R_ego^T R."""
-        out = np.empty(len(rotations))
-        for i, q in enumerate(rotations):
-            out[i] = yaw_of_matrix(self.rot.T @ quat_to_matrix(q))
-        return out
+        return self.heading_yaws(np.array([quat_to_matrix(q)[:, 0] for q in rotations]).reshape(-1, 3))
+
+    def heading_yaws(self, headings: np.ndarray) -> np.ndarray:
+        """[N, 3] global body-x unit vectors (first column of R) -> [N] yaw in this ego frame."""
+        local = headings @ self.rot  # [N, 3] = (R_ego^T h)^T: the first column of R_ego^T R
+        return np.arctan2(local[:, 1], local[:, 0])
 
 
 __all__ = ["quat_to_matrix", "quat_yaw", "yaw_of_matrix", "wrap_angle", "EgoFrame"]
