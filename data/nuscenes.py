@@ -164,7 +164,12 @@ class NuScenesDB:
         for rec in ann.rows.values():
             s_tok = ann.field(rec, "sample_token")
             sample.get(s_tok, f"sample_annotation {rec['token']}.sample_token")
-            self.anns_by_sample.setdefault(s_tok, {})[ann.field(rec, "instance_token")] = rec
+            by_instance = self.anns_by_sample.setdefault(s_tok, {})
+            inst = ann.field(rec, "instance_token")
+            if inst in by_instance:
+                raise DataError(f"{ann.path}: records {by_instance[inst]['token']!r} and {rec['token']!r} both "
+                                f"annotate instance {inst!r} in sample {s_tok!r}")
+            by_instance[inst] = rec
         self.scene_by_name = {self.t["scene"].field(r, "name"): r for r in self.t["scene"].rows.values()}
         self._keyframes: dict[str, list[str]] = {}
 
