@@ -333,6 +333,9 @@ class Converter:
         scene = self.db.t["scene"].get(rec["scene_token"], f"sample {sample_token}.scene_token")
         self._enter(scene)
         keys = self.db.keyframes(scene)
+        if sample_token not in keys:
+            raise DataError(f"{self.db.t['sample'].path}: sample {sample_token!r} is not on the `next` chain of "
+                            f"its scene {scene['token']!r}")
         i = keys.index(sample_token)
         poses = [self.db.ego_pose(k) for k in keys[max(0, i - N_HISTORY): i + N_FUTURE + 1]]
         lo = max(0, i - N_HISTORY)
