@@ -17,7 +17,7 @@ from .text import format_decision
 LONG_LABELS = ("Traffic knowledge:", "Element recognition:", "Traffic graph:", "Target attributes:",
                "Ego decision:")
 BRACKETS = ((10.0, "within 10 m"), (25.0, "10 to 25 m"), (50.0, "25 to 50 m"))
-FAR = "more than 50 m away"
+FAR = "more than 50 m"
 
 KNOWLEDGE = {
     "red_light": ["A red light means stopping before the stop line.", "At a red signal traffic must wait at the line."],
@@ -61,11 +61,10 @@ def _cue_sentence(f: dict[str, Any], rng: np.random.Generator) -> str:
     cue, light, ped, lead, blk = f["cue"], f["light"], f["pedestrian"], f["lead"], f["blocked"]
     if light is not None and cue in ("red_light", "red_wait", "yellow_stop", "yellow_go", "green_light",
                                      "green_start", "turn"):
-        base = _pick(rng, ["the light ahead is {c}", "the traffic light shows {c}", "a {c} light is ahead"])
-        s = base.format(c=light["state"])
         if cue == "turn":
-            s += f" and the route turns {f['command'].lower()}"
-        return s
+            return f"the light is {light['state']} for my {f['command'].lower()} turn"
+        return _pick(rng, ["the light ahead is {c}", "the traffic light shows {c}", "a {c} light is ahead"]).format(
+            c=light["state"])
     if cue == "pedestrian" and ped is not None:
         return _pick(rng, ["a pedestrian is crossing {side}", "a pedestrian is in the road {side}"]).format(
             side=ped["side"])
@@ -80,22 +79,27 @@ def _cue_sentence(f: dict[str, Any], rng: np.random.Generator) -> str:
     if cue == "curve":
         return _pick(rng, ["the road bends {b} ahead", "a {b} bend is ahead"]).format(b=f["bend"])
     if cue == "command_change":
-        return "the mission asks for a lane change and the next lane is free"
+        return f"the {f['command'].lower()} lane is free for the requested change"
     return _pick(rng, ["the road ahead is clear", "nothing blocks my lane"])
 
 
 def _decision_phrase(f: dict[str, Any]) -> str:
     meta, cue = f["meta_action"], f["cue"]
-    lon = {"accelerate": "speed up", "keep speed": "keep my speed", "decelerate": "slow down",
+    lon = {"accelerate": "speed up", "keep speed": "keep speed", "decelerate": "slow down",
            "stop": "stay stopped"}[meta["longitudinal"]]
     if meta["longitudinal"] == "decelerate" and cue in ("red_light", "yellow_stop", "pedestrian", "blocked_stop"):
-        lon = "slow down to stop"
+        lon = "slow to a stop"
     lat = meta["lateral"]
+    if cue == "turn" and not lat.endswith("turn"):
+        return f"{lon} and begin the {f['command'].lower()} turn"
     if lat == "straight":
         if f["lane_change"]:
             return f"{lon} and start moving to the {'left' if f['lane_change'] > 0 else 'right'} lane"
         return f"{lon} and hold my lane" if f["bend"] == "straight" else f"{lon} and follow the bend"
-    return f"{lon} and make a {lat}"
+    if lat.endswith("lane change"):
+        return f"{lon} and change to the {lat.split()[0]} lane"
+    return f"{lon} and {lat.replace(' turn', '')}".replace(" and left", " and turn left").replace(
+        " and right", " and turn right")
 
 
 def _elements(f: dict[str, Any], rng: np.random.Generator) -> str:

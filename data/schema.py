@@ -102,9 +102,10 @@ def _str(v: Any, where: str, name: str, choices: Iterable[str] | None = None) ->
     return v
 
 
-def _require(obj: dict, key: str, where: str) -> Any:
+def _require(obj: dict, key: str, where: str, parent: str = "") -> Any:
+    """obj[key], or a DataError naming the dotted field (e.g. 'ego_status.yaw_rate') when it is absent."""
     if key not in obj:
-        raise _fail(where, key, "missing")
+        raise _fail(where, f"{parent}.{key}" if parent else key, "missing")
     return obj[key]
 
 
@@ -124,7 +125,8 @@ def sample_from_json(obj: Any, where: str, root: str = "") -> PlanningSample:
     status = _require(obj, "ego_status", where)
     if not isinstance(status, dict):
         raise _fail(where, "ego_status", "expected an object")
-    status = {k: _num(_require(status, k, where), where, f"ego_status.{k}") for k in ("speed", "accel", "yaw_rate")}
+    status = {k: _num(_require(status, k, where, "ego_status"), where, f"ego_status.{k}")
+              for k in ("speed", "accel", "yaw_rate")}
     command = _str(_require(obj, "command", where), where, "command", COMMANDS)
     future = _points(_require(obj, "future", where), N_FUTURE, 2, where, "future")
     mask = _require(obj, "future_mask", where)
@@ -134,24 +136,24 @@ def sample_from_json(obj: Any, where: str, root: str = "") -> PlanningSample:
     if not isinstance(meta, dict):
         raise _fail(where, "meta_action", "expected an object")
     meta = {
-        "lateral": _str(_require(meta, "lateral", where), where, "meta_action.lateral", LATERAL),
-        "longitudinal": _str(_require(meta, "longitudinal", where), where, "meta_action.longitudinal", LONGITUDINAL),
+        "lateral": _str(_require(meta, "lateral", where, "meta_action"), where, "meta_action.lateral", LATERAL),
+        "longitudinal": _str(_require(meta, "longitudinal", where, "meta_action"), where, "meta_action.longitudinal", LONGITUDINAL),
     }
     agents = []
     for i, a in enumerate(obj.get("agents", [])):
         w = f"agents[{i}]"
         if not isinstance(a, dict):
             raise _fail(where, w, "expected an object")
-        fut = _require(a, "future", where)
+        fut = _require(a, "future", where, w)
         if not isinstance(fut, list) or len(fut) != N_FUTURE:
             raise _fail(where, f"{w}.future", f"expected {N_FUTURE} entries")
         fut_ok = [None if p is None else _points([p], 1, 3, where, f"{w}.future")[0] for p in fut]
         agents.append(
             Agent(
-                id=str(_require(a, "id", where)),
-                category=_str(_require(a, "category", where), where, f"{w}.category"),
-                size=_points([_require(a, "size", where)], 1, 2, where, f"{w}.size")[0],
-                pose=_points([_require(a, "pose", where)], 1, 3, where, f"{w}.pose")[0],
+                id=str(_require(a, "id", where, w)),
+                category=_str(_require(a, "category", where, w), where, f"{w}.category"),
+                size=_points([_require(a, "size", where, w)], 1, 2, where, f"{w}.size")[0],
+                pose=_points([_require(a, "pose", where, w)], 1, 3, where, f"{w}.pose")[0],
                 future=fut_ok,
             )
         )

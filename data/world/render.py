@@ -283,13 +283,6 @@ class BEVCamera:
             pts = self.px(xy)
             for a, b in _runs(on, np.ones(len(on), int)):
                 draw.line(pts[a:b], fill=rgb, width=1)
-        bar = _stop_bar(scene)
-        if bar is not None:
-            # the light's state is painted as its stop line, thick enough to read at 112 px
-            wide = bar.copy()
-            wide[:2, 0] -= 0.8
-            wide[2:, 0] += 0.8
-            draw.polygon(self.px(wide), fill=LIGHT_RGB[scene.light.state])
         for veh, br in zip(scene.vehicles, brake):
             length, width, _ = VEHICLE_SIZES[veh.category]
             x, y, yaw = (np.array(float(v)) for v in veh.traj[0])
@@ -298,6 +291,13 @@ class BEVCamera:
             if br:
                 rear = box_corners(x, y, yaw, length, width)[[1, 2]]
                 draw.line(self.px(rear), fill=BRAKE_RGB, width=max(2, self.size // 50))
+        bar = _stop_bar(scene)
+        if bar is not None:
+            # the light's state is painted as its stop line, over any queue, thick enough to read at 112 px
+            wide = bar.copy()
+            wide[[0, 3], 0] -= 0.8
+            wide[[1, 2], 0] += 0.8
+            draw.polygon(self.px(wide), fill=LIGHT_RGB[scene.light.state])
         r = max(1.5, self.size / 60)
         for p in scene.peds:
             (u, v), = self.px(p.traj[:1, :2])

@@ -227,7 +227,7 @@ def sample_scene(rng: np.random.Generator, kind: str | None = None) -> Scene:
         s_p = _u(rng, max(12.0, _stopping_distance(ego_v) + 9.0), 45.0)
         right, left = edges
         d0 = _u(rng, right + 0.3, left - 0.3)
-        to_left = rng.random() < 0.5
+        to_left = d0 < 0 if abs(d0) > 0.5 else rng.random() < 0.5  # walking into, or across, the ego lane
         x, y, yaw = road.offset_points(np.array(s_p), d0)
         scene.peds.append(Pedestrian("ped_x", float(x), float(y), float(yaw) + (1 if to_left else -1) * math.pi / 2,
                                      _u(rng, 0.9, 1.6)))

@@ -1,0 +1,100 @@
+"""RP-CoT and QA text: domain order, the decision line, length budgets, and answers that match the scene."""
+
+import re
+
+import numpy as np
+import pytest
+
+from data.cot import BRACKETS, FAR, LONG_LABELS, distance_bracket, long_cot, qa_pairs, short_cot
+from data.schema import QA_DOMAINS
+from data.text import format_decision
+from data.world import synth_sample
+
+
+@pytest.fixture(scope="module")
+def items():
+    return [synth_sample(11, "train", i, cameras=()) for i in range(250)]
+
+
+def test_distance_brackets_by_hand():
+    assert [distance_bracket(d) for d in (0.0, 9.99, 10.0, 24.9, 25.0, 49.9, 50.0, None)] == [
+        "within 10 m", "within 10 m", "10 to 25 m", "10 to 25 m", "25 to 50 m", "25 to 50 m", FAR, FAR]
+    assert len(BRACKETS) == 3
+
+
+def test_long_cot_walks_the_five_domains_in_order(items):
+    for it in items:
+        text = it.sample.cot["long"]
+        pos = [text.find(label) for label in LONG_LABELS]
+        assert all(p >= 0 for p in pos) and pos == sorted(pos), text
+        assert text.endswith(format_decision(it.sample.meta_action))
+        assert len(text.split()) <= 90, (len(text.split()), text)
+
+
+def test_short_cot_is_short_and_ends_with_the_decision(items):
+    for it in items:
+        text = it.sample.cot["short"]
+        assert text.endswith(format_decision(it.sample.meta_action))
+        assert len(text.split()) <= 25, text
+        assert 1 <= len(re.findall(r"[.!?](\s|$)", text)) <= 2, text
+
+
+CUE_WORDS = {  # the visual fact each decisive cue must be named by
+    "red_light": "red", "red_wait": "red", "yellow_stop": "yellow", "yellow_go": "yellow", "green_light": "green",
+    "green_start": "green", "pedestrian": "pedestrian", "blocked_change": "block", "blocked_stop": "block",
+    "lead_brake": "brak", "curve": "bend",
+}
+
+
+def test_cot_names_the_cue_that_drives_the_decision(items):
+    seen = set()
+    for it in items:
+        word = CUE_WORDS.get(it.facts["cue"])
+        if word is None:
+            continue
+        seen.add(it.facts["cue"])
+        assert word in it.sample.cot["short"].lower() and word in it.sample.cot["long"].lower(), it.sample.cot
+    assert {"red_light", "pedestrian", "blocked_change", "lead_brake", "curve"} <= seen
+
+
+def test_qa_answers_match_the_scene_facts(items):
+    for it in items:
+        f, qa = it.facts, it.sample.qa
+        assert 4 <= len(qa) <= 6
+        assert all(x["domain"] in QA_DOMAINS for x in qa)
+        for x in qa:
+            q, a = x["q"], x["a"]
+            if "light" in q and "brake" not in q:
+                assert (f["light"]["state"] in a) if f["light"] else ("no traffic light" in a)
+            elif "pedestrian" in q or "walking" in q:
+                p = f["pedestrian"]
+                assert a.startswith("Yes") == (p is not None)
+                if p:
+                    assert distance_bracket(p["distance"]) in a and p["side"] in a
+            elif "gap to the car" in q or "distance to the lead" in q or "How far ahead" in q:
+                lead = f["lead"]
+                assert (distance_bracket(lead["distance"]) in a) if lead else a.startswith("There is no vehicle")
+            elif "braking" in q or "brake lights" in q:
+                assert a.startswith("Yes") == f["lead"]["braking"]
+            elif "blocked" in q or "obstacle in your lane" in q:
+                assert a.startswith("Yes") == (f["blocked"] is not None)
+            elif "continue in your lane" in q:
+                assert a.startswith("Yes") == (f["blocked"] is None)
+            elif "bend" in q or "curve" in q or "straight" in q:
+                assert (f["bend"] in a) if f["bend"] != "straight" else ("straight" in a)
+            elif x["domain"] == "ego decision":
+                assert a.endswith(format_decision(f["meta_action"]))
+
+
+def test_phrasings_vary_but_a_seed_fixes_them(items):
+    light_qs = {x["q"] for it in items for x in it.sample.qa if "colour" in x["q"] or "signal" in x["q"]
+                or "red, yellow" in x["q"]}
+    assert len(light_qs) >= 3
+    shorts = {it.sample.cot["short"] for it in items if it.facts["cue"] == "red_light"}
+    assert len(shorts) >= 3
+    f = items[0].facts
+    a = (long_cot(f, np.random.default_rng(5)), short_cot(f, np.random.default_rng(5)),
+         qa_pairs(f, np.random.default_rng(5)))
+    b = (long_cot(f, np.random.default_rng(5)), short_cot(f, np.random.default_rng(5)),
+         qa_pairs(f, np.random.default_rng(5)))
+    assert a == b
