@@ -44,7 +44,8 @@ def _sync(device: torch.device) -> float:
 
 
 def _no_grad_logprobs(model: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig) -> torch.Tensor:
-    out = torch.zeros(b.ids.shape, dtype=torch.float32, device=b.ids.device)
+    dtype = torch.promote_types(model.output_embedding().dtype, torch.float32)  # fp64 models keep fp64
+    out = torch.zeros(b.ids.shape, dtype=dtype, device=b.ids.device)
     with torch.no_grad(), autocast(b.ids.device, cfg.bf16):
         for sl in micro_slices(b.ids.shape[0], cfg.micro_batch_size):
             out[sl] = policy_logprobs(

@@ -55,17 +55,18 @@ def policy_logprobs(
 
     Columns after the last generated token of these rows are never run through the model.
     """
-    logp = torch.zeros(ids.shape, dtype=torch.float32, device=ids.device)
-    entropy = torch.zeros_like(logp)
+    weight = policy.output_embedding()
     cols = gen_mask.any(dim=0).nonzero()
     if cols.numel() == 0:
-        return logp, entropy
+        zeros = torch.zeros(ids.shape, dtype=torch.promote_types(weight.dtype, torch.float32), device=ids.device)
+        return zeros, zeros.clone()
     t = int(cols.max()) + 1
     hidden = policy.completion_hidden(ctx, prompt_index, ids[:, :t], gen_mask[:, :t])  # [b, t, H]
-    lp, ent = completion_logprobs(hidden, policy.output_embedding(), ids[:, :t], gen_mask[:, :t], temperature, chunk)
+    lp, ent = completion_logprobs(hidden, weight, ids[:, :t], gen_mask[:, :t], temperature, chunk)
     if t == ids.shape[1]:
         return lp, ent
-    return torch.cat((lp, logp[:, t:]), dim=1), torch.cat((ent, entropy[:, t:]), dim=1)
+    pad = (0, ids.shape[1] - t)
+    return torch.nn.functional.pad(lp, pad), torch.nn.functional.pad(ent, pad)
 
 
 def rollout(
