@@ -84,12 +84,22 @@ def agent_arrays(samples: Sequence[PlanningSample], categories: Sequence[str]) -
     return boxes, present
 
 
-def grid_collisions(traj: np.ndarray, boxes: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """ST-P3 box collision. traj [B, 6, 2], boxes [B, A, 6, 5], present [B, A, 6] -> [B, 6] bool."""
+def agent_cells(boxes: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """boxes [B, A, 6, 5] -> [B, A, 6, 4, 2] int (row, col) polygon vertices on the grid (absent agents: anything)."""
+    b0 = np.where(present[..., None], boxes, 0.0)
+    return agent_polygon_cells(box_corners(b0[..., 0], b0[..., 1], b0[..., 2], b0[..., 3], b0[..., 4]))
+
+
+def grid_collisions(
+    traj: np.ndarray, boxes: np.ndarray, present: np.ndarray, poly: np.ndarray | None = None
+) -> np.ndarray:
+    """ST-P3 box collision. traj [B, 6, 2], boxes [B, A, 6, 5], present [B, A, 6] -> [B, 6] bool.
+
+    `poly` = agent_cells(boxes, present) may be passed in to share it between the predicted and the GT pass.
+    """
     cells = shift_ego_cells(traj)  # [B, 6, 32, 2] (row, col)
     lo, hi = cells.min(-2), cells.max(-2)  # [B, 6, 2] the (clipped) ego cell bounds
-    b0 = np.where(present[..., None], boxes, 0.0)
-    poly = agent_polygon_cells(box_corners(b0[..., 0], b0[..., 1], b0[..., 2], b0[..., 3], b0[..., 4]))  # [B,A,6,4,2]
+    poly = agent_cells(boxes, present) if poly is None else poly  # [B, A, 6, 4, 2]
     plo, phi = poly.min(-2), poly.max(-2)  # [B, A, 6, 2]; cv2 never writes outside the vertices' bounding box
     cand = present & (plo <= hi[:, None]).all(-1) & (phi >= lo[:, None]).all(-1)  # [B, A, 6]
     bi, ai, ti = np.nonzero(cand)
@@ -169,9 +179,11 @@ def planning_metrics(
     pred = np.where(pred_ok[:, None, None], pred, gt)  # failed rows are never counted; keep them finite
     l2 = np.hypot(*(pred - gt).transpose(2, 0, 1))  # [B, 6]
     boxes, present = agent_arrays(samples, cats)
-    collide = grid_collisions if collision == "grid" else polygon_collisions
-    pred_hit = collide(pred, boxes, present)
-    gt_hit = collide(gt, boxes, present)
+    if collision == "grid":
+        poly = agent_cells(boxes, present)
+        pred_hit, gt_hit = (grid_collisions(tr, boxes, present, poly) for tr in (pred, gt))
+    else:
+        pred_hit, gt_hit = (polygon_collisions(tr, boxes, present) for tr in (pred, gt))
     col = pred_hit & ~gt_hit  # a step where the GT box already overlaps an agent cannot count as a collision
     n_t = counted.sum(0)  # [6]
     with np.errstate(invalid="ignore", divide="ignore"):
