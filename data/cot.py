@@ -30,6 +30,8 @@ KNOWLEDGE = {
     "green_start": ["A green light allows pulling away from the stop line.", "Green means waiting traffic may go."],
     "turn": ["A green light allows the turn; turns need a low speed.", "Turning at a junction calls for a slow speed."],
     "pedestrian": ["Pedestrians on the road have priority.", "A driver must yield to people crossing the road."],
+    "pedestrian_clear": ["Pedestrians on the road have priority, but this one is clear of my path.",
+                         "Yield to people crossing; one clear of my path needs no braking."],
     "blocked_change": ["A stopped vehicle in the lane is passed by changing to a free lane.",
                        "An obstacle in the lane calls for a lane change when the next lane is free."],
     "blocked_stop": ["A stopped vehicle in the lane must be waited behind if no lane is free.",
@@ -68,6 +70,10 @@ def _cue_sentence(f: dict[str, Any], rng: np.random.Generator) -> str:
     if cue == "pedestrian" and ped is not None:
         return _pick(rng, ["a pedestrian is crossing {side}", "a pedestrian is in the road {side}"]).format(
             side=ped["side"])
+    if cue == "pedestrian_clear" and ped is not None:
+        if ped["side"] == "in the ego lane":
+            return "a pedestrian ahead is leaving my path"
+        return f"a pedestrian {ped['side']} is clear of my path"
     if cue.startswith("blocked") and blk is not None:
         cat = blk["category"].replace("_", " ")
         return _pick(rng, ["a stopped {c} blocks my lane", "my lane is blocked by a stopped {c}"]).format(c=cat)
@@ -231,7 +237,7 @@ def qa_pairs(f: dict[str, Any], rng: np.random.Generator) -> list[dict[str, str]
     first = []
     if f["light"] is not None:
         first.append(_qa_light)
-    if cue == "pedestrian":
+    if cue.startswith("pedestrian"):
         first.append(_qa_ped)
     if cue.startswith("blocked"):
         first.append(_qa_blocked)

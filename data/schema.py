@@ -14,7 +14,7 @@ import json
 import math
 import os
 import tempfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
@@ -65,8 +65,10 @@ class PlanningSample:
         return [Path(self.root) / im["path"] for im in self.images]
 
     def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        d.pop("root")
+        """A JSON-ready dict. Nested lists are shared with the sample, not copied (dataclasses.asdict's deep
+        copy was a tenth of `drive-r1 data synth`'s time): copy before mutating it."""
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "root"}
+        d["agents"] = [dict(vars(a)) for a in self.agents]
         if d["cot_mode"] is None:
             d.pop("cot_mode")
         return d

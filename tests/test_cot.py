@@ -41,7 +41,7 @@ def test_short_cot_is_short_and_ends_with_the_decision(items):
 
 CUE_WORDS = {  # the visual fact each decisive cue must be named by
     "red_light": "red", "red_wait": "red", "yellow_stop": "yellow", "yellow_go": "yellow", "green_light": "green",
-    "green_start": "green", "pedestrian": "pedestrian", "blocked_change": "block", "blocked_stop": "block",
+    "green_start": "green", "pedestrian": "pedestrian", "pedestrian_clear": "pedestrian", "blocked_change": "block", "blocked_stop": "block",
     "lead_brake": "brak", "curve": "bend",
 }
 

@@ -50,9 +50,10 @@ def _is_braking(speed: np.ndarray, parked: bool) -> bool:
     return bool((speed[2 * EVERY] - speed[0]) / (2 * EVERY * 0.1) < -1.0 or speed[0] < 0.1)
 
 
-def scene_facts(scene: Scene, plan: Plan, brake: list[bool]) -> dict[str, Any]:
-    """What the images show and the expert used. CoT and QA are written from these, never from the plan itself."""
-    f: dict[str, Any] = {"kind": scene.kind, "speed": round(scene.ego_v, 2), "command": scene.command}
+def scene_facts(scene: Scene, plan: Plan, brake: list[bool], meta_action: dict[str, str]) -> dict[str, Any]:
+    """What the images show and what the expert decided; CoT and QA are written from these alone."""
+    f: dict[str, Any] = {"kind": scene.kind, "speed": round(scene.ego_v, 2), "command": scene.command,
+                         "meta_action": meta_action}
     f["lanes"] = {"count": len(scene.same_dir_lanes()), "ego_from_right": scene.ego_lane + 1,
                   "oncoming": sum(1 for _, d in scene.lanes if d < 0)}
     light = None
@@ -109,6 +110,8 @@ def primary_cue(scene: Scene, plan: Plan, f: dict[str, Any]) -> str:
         return "green_start" if light["state"] == "green" else "red_wait"
     if scene.kind == "blocked":
         return "blocked_change" if plan.lane_change else "blocked_stop"
+    if scene.kind == "pedestrian" and f["meta_action"]["longitudinal"] in ("keep speed", "accelerate"):
+        return "pedestrian_clear"  # on the road, but walking clear of the ego's path within the horizon
     if scene.kind == "lane_change_cmd":
         return "command_change" if plan.lane_change else "free"
     return {"follow": "lead_follow"}.get(scene.kind, scene.kind)
@@ -142,8 +145,7 @@ def generate(rng: np.random.Generator, sample_id: str, kind: str | None = None) 
         command=command, future=future, future_mask=[1] * N_FUTURE,
         meta_action=derive_meta_action(future), agents=agents,
     )
-    facts = scene_facts(scene, plan, brake)
-    facts["meta_action"] = sample.meta_action
+    facts = scene_facts(scene, plan, brake, sample.meta_action)
     facts["stp3_command"] = derive_command(future)
     return WorldSample(sample, scene, plan, facts, brake)
 

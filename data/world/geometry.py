@@ -39,8 +39,12 @@ class Path:
         """Arc length and signed lateral offset (left positive) of points [...] onto the curve."""
         pts = np.stack([np.asarray(px, float), np.asarray(py, float)], -1)  # [..., 2]
         flat = pts.reshape(-1, 2)
-        d2 = (flat[:, None, 0] - self.x[None]) ** 2 + (flat[:, None, 1] - self.y[None]) ** 2  # [M, N]
-        i = np.argmin(d2, axis=1)
+        # coarse nearest sample on every 4th point, then the exact nearest among its 9 neighbours
+        cx, cy = self.x[::4], self.y[::4]
+        i0 = 4 * np.argmin((flat[:, None, 0] - cx[None]) ** 2 + (flat[:, None, 1] - cy[None]) ** 2, axis=1)
+        cand = np.clip(i0[:, None] + np.arange(-4, 5)[None], 0, len(self.x) - 1)  # [M, 9]
+        d2 = (flat[:, None, 0] - self.x[cand]) ** 2 + (flat[:, None, 1] - self.y[cand]) ** 2
+        i = cand[np.arange(len(flat)), np.argmin(d2, axis=1)]
         c, s_ = np.cos(self.yaw[i]), np.sin(self.yaw[i])
         dx, dy = flat[:, 0] - self.x[i], flat[:, 1] - self.y[i]
         along = dx * c + dy * s_
@@ -102,13 +106,9 @@ def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: float, wi
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Separating-axis test for convex quads a, b [..., 4, 2] (broadcast). True where they intersect."""
     a, b = np.broadcast_arrays(a, b)
-    hit = np.ones(a.shape[:-2], bool)
-    for poly in (a, b):
-        edges = np.roll(poly, -1, axis=-2) - poly  # [..., 4, 2]
-        normals = np.stack([-edges[..., 1], edges[..., 0]], -1)
-        for k in range(4):
-            n = normals[..., k : k + 1, :]  # [..., 1, 2]
-            pa, pb = (a * n).sum(-1), (b * n).sum(-1)  # [..., 4]
-            sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
-            hit &= ~sep
-    return hit
+    edges = np.concatenate([np.roll(a, -1, axis=-2) - a, np.roll(b, -1, axis=-2) - b], -2)  # [..., 8, 2]
+    normals = np.stack([-edges[..., 1], edges[..., 0]], -1)
+    pa = np.einsum("...nd,...kd->...nk", normals, a)  # [..., 8, 4] projections on every axis
+    pb = np.einsum("...nd,...kd->...nk", normals, b)
+    separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))  # [..., 8]
+    return ~separated.any(-1)

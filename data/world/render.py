@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -43,7 +44,7 @@ BEV_AHEAD = 55.0  # metres from the ego to the top edge; the ego sits at 75 % of
 
 def _png(img: Image.Image) -> bytes:
     buf = io.BytesIO()
-    img.save(buf, format="PNG", compress_level=6)
+    img.save(buf, format="PNG", compress_level=3)  # 6 makes files 15 % smaller at twice the time
     return buf.getvalue()
 
 
@@ -91,6 +92,19 @@ def _markings(scene: Scene):
     return out
 
 
+@dataclass
+class Layout:
+    """The ground drawing of a scene, shared by every camera."""
+
+    strips: list  # [(rgb, [N, 2] xy)]
+    markings: list  # [(rgb, on [N], [N, 2] xy)]
+    stop_bar: np.ndarray | None  # [4, 2]
+
+    @classmethod
+    def of(cls, scene: Scene) -> Layout:
+        return cls(_ground_strips(scene), _markings(scene), _stop_bar(scene))
+
+
 def _stop_bar(scene: Scene) -> np.ndarray | None:
     if scene.light is None:
         return None
@@ -125,21 +139,22 @@ class FrontCamera:
         if len(cam) >= 3:
             draw.polygon([tuple(p) for p in self.pix(cam).round(1).tolist()], fill=rgb)
 
-    def render(self, scene: Scene, brake: list[bool]) -> bytes:
+    def render(self, scene: Scene, brake: list[bool], layout: Layout | None = None) -> bytes:
+        layout = layout or Layout.of(scene)
         n = self.size
         img = Image.new("RGB", (n, n), GRASS)
         draw = ImageDraw.Draw(img)
         draw.rectangle([0, 0, n, int(self.horizon())], fill=SKY)
-        for rgb, xy in _ground_strips(scene):
+        for rgb, xy in layout.strips:
             self.polygon(draw, xy, rgb)
-        for rgb, on, xy in _markings(scene):
+        for rgb, on, xy in layout.markings:
             cam = self.to_cam(np.concatenate([xy, np.zeros((len(xy), 1))], -1))
             px = self.pix(cam)
             ok = on & (cam[:, 2] > NEAR)
             width = np.clip(self.f * 0.25 / np.maximum(cam[:, 2], NEAR), 1, 3).astype(int)
             for a, b in _runs(ok, width):
                 draw.line([tuple(p) for p in px[a:b].tolist()], fill=rgb, width=int(width[a]))
-        bar = _stop_bar(scene)
+        bar = layout.stop_bar
         if bar is not None:
             self.polygon(draw, bar, WHITE)
         objects = []  # (depth, draw function)
@@ -274,12 +289,13 @@ class BEVCamera:
         row = 0.75 * self.size - xy[..., 0] / self.res
         return [tuple(p) for p in np.stack([col, row], -1).round(1).tolist()]
 
-    def render(self, scene: Scene, brake: list[bool]) -> bytes:
+    def render(self, scene: Scene, brake: list[bool], layout: Layout | None = None) -> bytes:
+        layout = layout or Layout.of(scene)
         img = Image.new("RGB", (self.size, self.size), GRASS)
         draw = ImageDraw.Draw(img)
-        for rgb, xy in _ground_strips(scene):
+        for rgb, xy in layout.strips:
             draw.polygon(self.px(xy), fill=rgb)
-        for rgb, on, xy in _markings(scene):
+        for rgb, on, xy in layout.markings:
             pts = self.px(xy)
             for a, b in _runs(on, np.ones(len(on), int)):
                 draw.line(pts[a:b], fill=rgb, width=1)
@@ -291,14 +307,14 @@ class BEVCamera:
             if br:
                 rear = box_corners(x, y, yaw, length, width)[[1, 2]]
                 draw.line(self.px(rear), fill=BRAKE_RGB, width=max(2, self.size // 50))
-        bar = _stop_bar(scene)
+        bar = layout.stop_bar
         if bar is not None:
             # the light's state is painted as its stop line, over any queue, thick enough to read at 112 px
             wide = bar.copy()
             wide[[0, 3], 0] -= 0.8
             wide[[1, 2], 0] += 0.8
             draw.polygon(self.px(wide), fill=LIGHT_RGB[scene.light.state])
-        r = max(1.5, self.size / 60)
+        r = max(1.5, self.size / 45)
         for p in scene.peds:
             (u, v), = self.px(p.traj[:1, :2])
             draw.ellipse([u - r, v - r, u + r, v + r], fill=COLORS["pedestrian"])
@@ -310,11 +326,12 @@ class BEVCamera:
 def render_cameras(scene: Scene, brake: list[bool], cameras: tuple[str, ...], size: int) -> dict[str, bytes]:
     """PNG bytes per requested camera."""
     out = {}
+    layout = Layout.of(scene)
     for cam in cameras:
         if cam == "CAM_FRONT":
-            out[cam] = FrontCamera(size).render(scene, brake)
+            out[cam] = FrontCamera(size).render(scene, brake, layout)
         elif cam == "BEV":
-            out[cam] = BEVCamera(size).render(scene, brake)
+            out[cam] = BEVCamera(size).render(scene, brake, layout)
         else:
             raise ValueError(f"unknown camera {cam!r}; choose from {list(CAMERAS)}")
     return out

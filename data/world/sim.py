@@ -85,7 +85,10 @@ def simulate_agents(scene: Scene) -> None:
         x = p.x + np.cos(p.heading) * p.speed * t
         y = p.y + np.sin(p.heading) * p.speed * t
         p.traj = np.stack([x, y, np.full(N_SIM, p.heading)], -1)
-    ped_sd = [scene.road.project(p.traj[:, 0], p.traj[:, 1]) for p in scene.peds]  # each ([T], [T])
+    ped_sd = []  # per pedestrian: (s [T], d [T], on the carriageway [T]) along the road reference
+    for p in scene.peds:
+        sp, dp = scene.road.project(p.traj[:, 0], p.traj[:, 1])
+        ped_sd.append((sp, dp, _on_road(scene, dp)))
     order = sorted(scene.vehicles, key=lambda v: (v.lane, -scene.lanes[v.lane][1] * v.s))
     done: dict[int, list] = {}  # lane -> [(vehicle, u[T])] of vehicles already simulated
     for veh in order:
@@ -116,8 +119,8 @@ def simulate_agents(scene: Scene) -> None:
                     obs.append((uw[k] - w.size[0] / 2 - u[k] - length / 2, v[k] - vw, IDM_S0))
                 if line is not None and u[k] + length / 2 < line:
                     obs.append((line - u[k] - length / 2, v[k], IDM_S0_LINE))
-                for (sp, dp) in ped_sd:
-                    if _on_road(scene, dp[k : k + 1])[0] and abs(dp[k] - d_lane) < LANE_W / 2 + 1.0:
+                for sp, dp, on_road in ped_sd:
+                    if on_road[k] and abs(dp[k] - d_lane) < LANE_W / 2 + 1.0:
                         up = direction * sp[k]
                         if up > u[k] + length / 2 - 0.5:
                             obs.append((up - 0.3 - u[k] - length / 2, v[k], IDM_S0))
