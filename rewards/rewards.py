@@ -18,6 +18,7 @@ import numpy as np
 from data.schema import LATERAL, LONGITUDINAL, PlanningSample
 from data.text import DECISION_PREFIX
 
+from .metrics import gt_arrays
 from .parse import Parsed, parse_output, points_array
 
 COMPONENTS = ("trajectory", "format", "repetition", "meta_action")
@@ -28,13 +29,6 @@ DISTANCES = ("stacked", "mean")
 
 def _as_parsed(items: Sequence[Parsed | str]) -> list[Parsed]:
     return [p if isinstance(p, Parsed) else parse_output(p) for p in items]
-
-
-def _gt(samples: Sequence[PlanningSample]) -> tuple[np.ndarray, np.ndarray]:
-    """-> (future [B, 6, 2], mask [B, 6] float)."""
-    fut = np.array([s.future for s in samples], dtype=np.float64).reshape(len(samples), -1, 2)
-    mask = np.array([s.future_mask for s in samples], dtype=np.float64).reshape(len(samples), -1)
-    return fut, mask
 
 
 def trajectory_distance(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, mode: str = "stacked") -> np.ndarray:
@@ -56,8 +50,8 @@ def trajectory_reward(
 ) -> np.ndarray:
     """[B] in [0, 1]: 2 e^{-d} / (1 + e^{-d}); 1 at d = 0, 0.538 at d = 1, 0 when parsing failed."""
     pred, ok = points_array(_as_parsed(parsed))
-    gt, mask = _gt(samples)
-    d = trajectory_distance(pred, gt, mask, mode)
+    gt, mask = gt_arrays(samples)
+    d = trajectory_distance(pred, gt, mask.astype(np.float64), mode)
     e = np.exp(-d)  # d >= 0, so no overflow; underflow to 0 is the right limit
     return np.where(ok, 2.0 * e / (1.0 + e), 0.0)
 
