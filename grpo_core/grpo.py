@@ -22,6 +22,7 @@ from grpo_core.losses import aggregate_loss, grpo_token_loss, loss_denominator, 
 from grpo_core.metrics import Sums, mean_std, ratio
 from grpo_core.rollout import RewardFn, RolloutBatch, policy_logprobs, rollout
 from grpo_core.train_common import (
+    advance_schedule,
     autocast,
     build_optimizer,
     build_scheduler,
@@ -164,7 +165,7 @@ def grpo_train(
         for _ in range(cfg.mu):
             ta = _sync(device)
             if counts["seqs"] == 0:  # every group dropped on every rank: no update, the schedule still moves
-                scheduler.step()
+                advance_schedule(scheduler)
                 continue
             nonfinite = grpo_update(policy, ctx, batch, cfg, denom, sums)
             tb = _sync(device)

@@ -7,6 +7,8 @@ import functools
 import json
 import math
 import os
+import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -123,8 +125,15 @@ def guarded_update(
     if not skipped:
         optimizer.step()
     optimizer.zero_grad(set_to_none=True)
-    scheduler.step()
+    advance_schedule(scheduler)
     return norm, skipped
+
+
+def advance_schedule(scheduler: torch.optim.lr_scheduler.LRScheduler) -> None:
+    """scheduler.step(), without torch's warning when the update before it was skipped on purpose."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=re.escape("Detected call of `lr_scheduler.step()` before"))
+        scheduler.step()
 
 
 @dataclass

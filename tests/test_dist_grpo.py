@@ -1,5 +1,5 @@
 """A 2-process GRPO step (torchrun, gloo, CPU) on the micro VLM equals a 1-process step over the union of both
-ranks' prompts, for `grpo` and `dapo`; and a rank that dies makes the other fail fast with a clear message.
+ranks' prompts, for `grpo` and `dapo` (and 2 SFT steps on the toy model likewise); and a rank that dies makes the other fail fast with a clear message.
 
 The model runs in float64. In float32 the loss and the grad norm still agree to ~1e-7, but AdamW's first update
 (about lr * sign(g)) amplifies round-off in near-zero gradient entries to ~1e-5 in a few weights at lr 1e-3, which
@@ -36,6 +36,19 @@ def _train_once(loss_type: str, env):
     return policy, hist
 
 
+def _sft_once(env):
+    from test_sft import copy_examples
+
+    from grpo_core.config import SFTConfig
+    from grpo_core.sft import sft_train
+    from grpo_core.toy import ToyPolicy
+
+    torch.manual_seed(0)
+    policy = ToyPolicy().double()
+    cfg = SFTConfig(steps=2, batch_size=8, micro_batch_size=3, lr=3e-3, progress=False, device="cpu")
+    return policy, sft_train(policy, copy_examples(), cfg, env=env)
+
+
 def _worker(mode: str, out: str) -> None:
     torch.set_num_threads(1)  # two processes on two cores
     from grpo_core.dist import all_reduce_sum, init_distributed
@@ -55,6 +68,10 @@ def _worker(mode: str, out: str) -> None:
         tensors["loss"] = torch.tensor([hist[0]["train/loss"]], dtype=torch.float64)
         tensors["grad_norm"] = torch.tensor([hist[0]["train/grad_norm"]], dtype=torch.float64)
         save_file(tensors, os.path.join(out, f"{lt}_rank{env.rank}.safetensors"))
+    policy, hist = _sft_once(env)
+    tensors = {k: v.clone().contiguous() for k, v in policy.state_dict().items()}
+    tensors["loss"] = torch.tensor([hist[-1]["train/loss"]], dtype=torch.float64)
+    save_file(tensors, os.path.join(out, f"sft_rank{env.rank}.safetensors"))
 
 
 def _torchrun(mode: str, out: Path, timeout: float, extra_env: dict | None = None):
@@ -86,6 +103,13 @@ def test_two_process_step_equals_single_process_over_union(tmp_path):
         # compute in fp32, hence 1e-6)
         assert r0["loss"].item() == pytest.approx(hist[0]["train/loss"], rel=1e-6)
         assert r0["grad_norm"].item() == pytest.approx(hist[0]["train/grad_norm"], rel=1e-6)
+    # SFT shares the update path; its token-mean normaliser is global too
+    r0, r1 = (load_file(str(tmp_path / f"sft_rank{r}.safetensors")) for r in (0, 1))
+    single, hist = _sft_once(DistEnv())
+    ref = single.state_dict()
+    assert all(torch.equal(r0[k], r1[k]) for k in r0)
+    assert max((r0[k] - ref[k]).abs().max().item() for k in ref) < 1e-9
+    assert r0["loss"].item() == pytest.approx(hist[-1]["train/loss"], rel=1e-9)
     assert time.time() - t0 < 120
 
 

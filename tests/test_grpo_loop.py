@@ -1,0 +1,105 @@
+"""The GRPO loop on the toy policy: it learns, zero-variance groups are counted and optionally dropped,
+truncated completions can be masked, the reference syncs on schedule, metrics are flat `group/name` keys,
+and configs fail loudly."""
+
+import copy
+import json
+
+import pytest
+import torch
+
+from grpo_core.config import GRPOConfig, from_dict
+from grpo_core.dist import DistEnv, rank_seed, shard_range
+from grpo_core.grpo import grpo_train
+from grpo_core.toy import ToyPolicy
+
+PROMPTS = [[1, i, 30 - i] for i in range(3, 11)]
+
+
+def _cfg(**kw):
+    base = dict(steps=2, prompts_per_step=4, group_size=4, max_new_tokens=6, lr=1e-2, progress=False, device="cpu",
+                micro_batch_size=16)
+    base.update(kw)
+    return GRPOConfig(**base)
+
+
+def even_share(prompts, comp, g):
+    m = comp.mask.float()
+    r = ((comp.ids % 2 == 0).float() * m).sum(1) / m.sum(1).clamp(min=1)
+    return r, {"even": r}
+
+
+def test_grpo_increases_reward_on_toy_task(tmp_path):
+    torch.manual_seed(0)
+    hist = grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(steps=8, lr=2e-2, beta=0.0, mu=2, out_dir=str(tmp_path)),
+                      env=DistEnv())
+    first = sum(m["reward/total_mean"] for m in hist[:3]) / 3
+    last = sum(m["reward/total_mean"] for m in hist[-3:]) / 3
+    assert last > first + 0.15, (first, last)
+    rows = [json.loads(ln) for ln in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 8
+    for key in rows[0]:
+        assert key == "step" or key.count("/") == 1, key
+    assert json.loads((tmp_path / "config.json").read_text())["loss_type"] == "grpo"
+
+
+def _half_constant(prompts, comp, g):
+    """Groups of prompts with an odd 2nd token all get reward 1: zero variance."""
+    r, _ = even_share(prompts, comp, g)
+    const = torch.tensor([p[1] % 2 == 1 for p in prompts]).repeat_interleave(g)
+    r = torch.where(const, torch.ones_like(r), r)
+    return r, {"even": r}
+
+
+@pytest.mark.parametrize("drop", [False, True])
+def test_zero_variance_groups_are_counted_and_optionally_dropped(drop):
+    torch.manual_seed(0)
+    hist = grpo_train(ToyPolicy(), PROMPTS, _half_constant, _cfg(steps=1, drop_zero_std_groups=drop), env=DistEnv())
+    m = hist[0]
+    assert m["reward/zero_std_frac"] >= 0.5  # 2 of the 4 prompts are constant by construction
+    n_rows = 16 - 4 * round(m["reward/zero_std_frac"] * 4) if drop else 16
+    assert m["train/seqs"] == n_rows
+
+
+def test_mask_truncated_removes_loss_from_length_stopped_rows():
+    torch.manual_seed(0)
+    # no stop token: every completion runs out of budget, so masking leaves no token and no gradient
+    hist = grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(steps=1, mask_truncated=True, beta=0.0), env=DistEnv())
+    assert hist[0]["completion/truncated_frac"] == 1.0
+    assert hist[0]["train/loss"] == 0.0 and hist[0]["train/grad_norm"] == 0.0
+    torch.manual_seed(0)
+    hist = grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(steps=1, mask_truncated=False, beta=0.0), env=DistEnv())
+    assert hist[0]["train/grad_norm"] > 0.0
+
+
+@pytest.mark.parametrize("sync_every", [0, 2])
+def test_reference_model_syncs_every_k_steps(sync_every):
+    torch.manual_seed(0)
+    policy = ToyPolicy()
+    ref = copy.deepcopy(policy)
+    start = copy.deepcopy(policy.state_dict())
+    hist = grpo_train(policy, PROMPTS, even_share, _cfg(steps=2, ref_sync_every=sync_every), env=DistEnv(),
+                      ref_policy=ref)
+    synced = all(torch.equal(ref.state_dict()[k], policy.state_dict()[k]) for k in start)
+    unchanged = all(torch.equal(ref.state_dict()[k], start[k]) for k in start)
+    assert (synced, unchanged) == ((True, False) if sync_every else (False, True))
+    assert hist[1]["train/kl"] > 0.0  # by step 2 the policy has moved away from the step-1 reference
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(ValueError, match=r"grpo.toml \[grpo\]: unknown key\(s\) \['betaa'\]"):
+        from_dict(GRPOConfig, {"betaa": 0.1}, where="grpo.toml [grpo]")
+    with pytest.raises(ValueError, match="loss_type"):
+        from_dict(GRPOConfig, {"loss_type": "bnpo"})
+    with pytest.raises(ValueError, match="group_size"):
+        from_dict(GRPOConfig, {"group_size": 1})
+    cfg = from_dict(GRPOConfig, {"adam_betas": [0.9, 0.95], "stop_token_ids": [2]})
+    assert cfg.adam_betas == (0.9, 0.95) and cfg.stop_token_ids == (2,) and cfg.eps_high == 0.2
+
+
+def test_rank_seeds_differ_and_shards_hold_whole_prompts():
+    seeds = {rank_seed(0, step, rank) for step in range(3) for rank in range(4)}
+    assert len(seeds) == 12
+    assert [shard_range(8, DistEnv(rank=r, world_size=4)) for r in range(4)] == [(0, 2), (2, 4), (4, 6), (6, 8)]
+    with pytest.raises(ValueError, match="divisible by the world size"):
+        shard_range(6, DistEnv(rank=0, world_size=4))
