@@ -58,6 +58,10 @@ def dataset_stats(samples: Sequence[PlanningSample], cues: Sequence[str], stp3_c
         "lateral": {k: round(v / n, 4) for k, v in sorted(lat.items())},
         "longitudinal": {k: round(v / n, 4) for k, v in sorted(lon.items())},
         "cv_l2": {k: round(v, 4) for k, v in l2_stp3(cv, gt, mask).items()},
+        "cv_l2_avg_by_cue": {
+            c: round(l2_stp3(cv[idx], gt[idx], mask[idx])["avg"], 4)
+            for c in sorted(cue_count) for idx in [np.array([i for i, x in enumerate(cues) if x == c])]
+        },
         "meta_action_differs_from_cv": round(changed / n, 4),
         "command_matches_stp3_rule": round(sum(s.command == c for s, c in zip(samples, stp3_commands)) / n, 4),
     }

@@ -93,8 +93,9 @@ def _decision_phrase(f: dict[str, Any]) -> str:
     meta, cue = f["meta_action"], f["cue"]
     lon = {"accelerate": "speed up", "keep speed": "keep speed", "decelerate": "slow down",
            "stop": "stay stopped"}[meta["longitudinal"]]
-    if meta["longitudinal"] == "decelerate" and cue in ("red_light", "yellow_stop", "pedestrian", "blocked_stop"):
-        lon = "slow to a stop"
+    if cue in ("red_light", "yellow_stop", "pedestrian", "blocked_stop"):
+        # the stop is beyond the horizon when the decision says keep speed
+        lon = {"decelerate": "slow to a stop", "keep speed": "keep speed for now"}.get(meta["longitudinal"], lon)
     lat = meta["lateral"]
     if cue == "turn" and not lat.endswith("turn"):
         return f"{lon} and begin the {f['command'].lower()} turn"

@@ -54,6 +54,9 @@ def test_idm_hand_values():
     assert idm_accel(10.0, 12.0, [(30.0, 10.0, IDM_S0)]) == pytest.approx(1.8 * (1 - (10 / 12) ** 4 - (s_star / 30) ** 2))
     assert idm_accel(10.0, 12.0, [(30.0, 10.0, IDM_S0)]) == pytest.approx(-1.96674, abs=1e-5)
     assert idm_accel(10.0, 12.0, [(1.0, 10.0, IDM_S0)]) == A_MIN
+    # standing 2 m from a stop line (s0 = 1 m): wait rather than creep; 5 m away: pull up
+    assert idm_accel(0.0, 10.0, [(2.0, 0.0, 1.0)]) == 0.0
+    assert idm_accel(0.0, 10.0, [(5.0, 0.0, 1.0)]) == pytest.approx(IDM_A * (1 - (1.0 / 5.0) ** 2))
 
 
 def _menger(p0, p1, p2) -> float:

@@ -35,6 +35,7 @@ A_LAT = 3.0  # m/s^2 lateral acceleration the expert accepts in curves
 CURVE_PLAN_B = 2.0  # m/s^2 the desired-speed profile assumes when braking into a curve
 CURVE_BRAKE_MAX = 4.0  # m/s^2 the expert may brake to get back under the curve speed
 YELLOW_STOP_DECEL = 4.0  # stop for a yellow light if this deceleration (or less) suffices
+CREEP_GAP = 3.0  # m beyond the standstill gap within which a stopped vehicle stays stopped
 SAFETY_MARGIN = 0.3  # the expert's check inflates its box by this much on each side
 
 
@@ -52,6 +53,8 @@ class Plan:
 
 def idm_accel(v: float, v_des: float, obstacles: list[tuple[float, float, float]]) -> float:
     """IDM acceleration for speed v with obstacles [(gap m, closing speed m/s, standstill gap m)], clamped."""
+    if v < 0.05 and any(gap < s0 + CREEP_GAP for gap, _, s0 in obstacles):
+        return 0.0  # standing close behind something: wait instead of IDM's creep up to s0
     if v_des < 0.1:
         free = -IDM_B if v > 0 else 0.0
     elif v <= v_des:
