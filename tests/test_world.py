@@ -1,5 +1,6 @@
 """The synthetic world: geometry and IDM against hand values, and properties over many expert plans."""
 
+import copy
 import math
 
 import numpy as np
@@ -149,7 +150,7 @@ def test_every_kind_and_cues_change_the_plan(samples):
 
 
 def test_constant_velocity_and_l2_by_hand(samples):
-    s = samples[0].sample
+    s = copy.deepcopy(samples[0].sample)
     s.ego_history = [[-4.0, 0.0], [-3.0, 0.0], [-2.0, -0.5], [-1.0, -0.25]]
     assert constant_velocity(s) == [[1.0 * k, 0.25 * k] for k in range(1, 7)]
     pred = np.zeros((2, 6, 2))
@@ -192,3 +193,25 @@ def test_cameras_show_the_light_and_are_deterministic():
     bev = _pixels(BEVCamera(112).render(ss.world.scene, ss.world.brake_lights))
     assert tuple(bev[82, 56]) == (255, 255, 255)  # the ego box sits at a fixed pixel, x forward = up
     assert FrontCamera(64).render(ss.world.scene, ss.world.brake_lights)[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_brake_lights_and_pedestrians_are_drawn():
+    from data.world.render import BRAKE_RGB, COLORS
+
+    def count(png, rgb):
+        return int((np.abs(_pixels(png).astype(int) - rgb).sum(-1) < 30).sum())
+
+    checked = hidden = 0
+    for i in range(12):
+        ss = synth_sample(1, "val", i, kind="lead_brake")
+        if ss.facts["lead"]["distance"] < 30:
+            checked += 1
+            assert count(ss.images["CAM_FRONT"], BRAKE_RGB) >= 4 and count(ss.images["BEV"], BRAKE_RGB) >= 3
+        free = synth_sample(1, "val", i, kind="free")
+        if not any(free.world.brake_lights):
+            assert count(free.images["CAM_FRONT"], BRAKE_RGB) + count(free.images["BEV"], BRAKE_RGB) == 0
+        ped = synth_sample(1, "val", i, kind="pedestrian")
+        front = count(ped.images["CAM_FRONT"], COLORS["pedestrian"])
+        assert count(ped.images["BEV"], COLORS["pedestrian"]) >= 6  # BEV draws people over vehicles
+        hidden += front < 6  # a bus in the next lane may hide them from the front camera, as in life
+    assert checked >= 6 and hidden <= 2
