@@ -108,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
         "hf_tok_s": round(med["hf"], 1),
         "ratio": round(med["ours"] / med["hf"], 2),
         "ours_bf16_tok_s": round(med["ours_bf16"], 1),
+        # ours/hf within each repeat: steadier than the ratio of medians when other jobs share the cores
+        "ratio_per_repeat": [round(a / b, 2) for a, b in zip(rates["ours"], rates["hf"])],
         "batch": len(ps) * g,
         "new_tokens": new,
         "prompt_lengths": [len(p) for p in ps],

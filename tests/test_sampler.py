@@ -10,7 +10,7 @@ import torch
 from vlm_testlib import tiny_tokenizer
 
 from vlm import VLM, VLMPrompt, encode_prompt, preset
-from vlm.sampler import SamplingParams, filter_logits
+from vlm.sampler import SamplingParams, filter_logits, sample_categorical
 
 STOP = 7  # an arbitrary id used as the stop token in the tests below
 
@@ -183,3 +183,15 @@ def test_trainable_vision_and_gradient_checkpointing_give_same_grads(setup):
     assert grads[0].keys() == grads[1].keys()
     for n in grads[0]:
         assert torch.allclose(grads[0][n], grads[1][n], atol=1e-6), n
+
+
+def test_sample_categorical_matches_probabilities():
+    probs = torch.tensor([0.0, 0.5, 0.0, 0.3, 0.15, 0.05, 0.0])
+    n = 40000
+    draws = sample_categorical(probs.expand(n, -1), torch.Generator().manual_seed(0))
+    freq = torch.bincount(draws, minlength=7).float() / n
+    assert (freq[probs == 0] == 0).all()  # never a zero-probability token
+    assert (freq - probs).abs().max() < 0.01  # 4 sigma of a binomial at p=0.5 is 0.01
+    one_hot = torch.zeros(3, 7)
+    one_hot[torch.arange(3), torch.tensor([0, 6, 3])] = 1.0
+    assert sample_categorical(one_hot, None).tolist() == [0, 6, 3]

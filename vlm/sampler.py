@@ -70,6 +70,17 @@ def filter_logits(scaled: torch.Tensor, top_k: int, top_p: float) -> torch.Tenso
     return scaled
 
 
+def sample_categorical(probs: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """One draw per row of probs [B, V] by inverting the CDF with one uniform per row.
+
+    torch.multinomial draws an exponential per vocabulary entry (B*V random numbers), which on CPU cost more
+    than the rest of a micro model's decode step; this needs B. Zero-probability entries are never picked.
+    """
+    cdf = probs.cumsum(-1)  # [B, V]
+    u = torch.rand(probs.shape[0], 1, generator=generator, device=probs.device, dtype=cdf.dtype) * cdf[:, -1:]
+    return torch.searchsorted(cdf, u, right=True).squeeze(-1).clamp_(max=probs.shape[-1] - 1)
+
+
 def sample_tokens(
     logits: torch.Tensor, params: Any, generator: torch.Generator | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -80,8 +91,7 @@ def sample_tokens(
     if params.greedy:
         tok = scaled.argmax(-1)
     else:
-        probs = filter_logits(scaled, params.top_k, params.top_p).softmax(-1)
-        tok = torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+        tok = sample_categorical(filter_logits(scaled, params.top_k, params.top_p).softmax(-1), generator)
     return tok, logp_all.gather(-1, tok[:, None]).squeeze(-1)
 
 
