@@ -12,6 +12,7 @@ import torch
 from PIL import Image
 from vlm_testlib import hf_qwen2_dir, tiny_tokenizer
 
+from drive_r1 import cli
 from vlm import VLM, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
 from vlm.sampler import SamplingParams
 
@@ -72,7 +73,7 @@ def test_vlm_checkpoint_with_image_round_trips(tmp_path):
     assert res.stdout == tok.decode(comp) + "\n"
 
 
-def test_bad_input_gives_one_line_and_exit_2(hf_dir, tmp_path):
+def test_bad_input_gives_one_line_and_exit_2(hf_dir, tmp_path, capsys):
     d, _, _ = hf_dir
     bad_arch = tmp_path / "bad_arch"
     bad_arch.mkdir()
@@ -93,8 +94,12 @@ def test_bad_input_gives_one_line_and_exit_2(hf_dir, tmp_path):
         (["--model", str(d), "--prompt", "stop " * 200, "--max-new-tokens", "8"], "exceeds the model context of 256"),
         (["--model", str(d), "--prompt", "x", "--image", str(tmp_path / "a.png")], "text-only model, cannot take --image"),
     ]
-    for argv, needle in cases:
-        res = _run(*argv)
-        assert res.returncode == 2, (argv, res.stderr)
-        lines = res.stderr.strip().splitlines()
-        assert len(lines) == 1 and needle in lines[0], (needle, res.stderr)
+    for i, (argv, needle) in enumerate(cases):
+        if i < 2:  # the real console path, in a subprocess
+            rc, stderr = (res := _run(*argv)).returncode, res.stderr
+        else:  # the same dispatcher in-process, to keep the test fast
+            rc = cli.main(["generate", *argv])
+            stderr = capsys.readouterr().err
+        assert rc == 2, (argv, stderr)
+        lines = stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], (needle, stderr)
