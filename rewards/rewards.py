@@ -75,9 +75,10 @@ def _phrase_re(vocab: Sequence[str]) -> re.Pattern:
 
 _LAT_RE, _LON_RE = _phrase_re(LATERAL), _phrase_re(LONGITUDINAL)
 # "Meta-action:" also matches "meta action :", "META-ACTION:"; then "{lateral}, {longitudinal}" up to '.' or EOL.
+# Every repeat is bounded and the groups cannot overlap their delimiters, so no input makes the match superlinear.
 _DECISION_RE = re.compile(
-    r"[\s-]*".join(map(re.escape, re.split(r"[\s-]+", DECISION_PREFIX.rstrip(":"))))
-    + r"\s*:\s*([^,\n]*?)\s*,\s*([^.\n]*)",
+    r"[\s-]{0,3}".join(map(re.escape, re.split(r"[\s-]+", DECISION_PREFIX.rstrip(":"))))
+    + r"\s{0,3}:([^,\n]{0,64}),([^.\n]{0,64})",
     re.I,
 )
 

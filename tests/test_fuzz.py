@@ -111,3 +111,20 @@ def test_ten_thousand_mutations():
 def test_hypothesis_strings(text):
     _check([text, text[::-1]], _samples(2))
     assert parse_output(None).status == "not_text"
+
+
+def test_adversarial_long_inputs_stay_linear():
+    # Each was quadratic (or worse) under some earlier regex; 1 MB must take well under a second or two, not minutes.
+    import time
+
+    cases = [
+        "<think>" + "Meta-action: " * 80_000 + "</think>",
+        "<think>Meta-action:" + " " * 1_000_000 + "x</think>",
+        "<think>" + "left " * 200_000 + "</think>",
+        "<trajectory>[" + "(1, 1), " * 120_000 + "]</trajectory>",
+        "<trajectory>[" + "(" * 1_000_000 + "</trajectory>",
+    ]
+    for text in cases:
+        t0 = time.perf_counter()
+        _check([text], _samples(1))
+        assert time.perf_counter() - t0 < 20.0, text[:40]
