@@ -105,8 +105,10 @@ def load_model(path: str | os.PathLike, dtype: torch.dtype = torch.float32, devi
         if tuple(v.shape) != tuple(ref[k].shape):
             raise ValueError(f"{d}: tensor {k} has shape {tuple(v.shape)}, the config needs {tuple(ref[k].shape)}")
     state = {k: v.to(device=device, dtype=dtype) for k, v in state.items()}
-    model.load_state_dict(state, strict=False, assign=True)
-    model.language_model.tie_weights()
+    if cfg.lm.tie_word_embeddings:
+        state[head] = state["language_model.model.embed_tokens.weight"]
+    model.load_state_dict(state, strict=True, assign=True)
+    model.language_model.tie_weights()  # assign=True replaced the shared Parameter by two; share one again
     return model
 
 
