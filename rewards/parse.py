@@ -42,9 +42,9 @@ STATUSES = (
 # [0-9], not \d: \d matches every Unicode digit and float() would accept them.
 _NUM = r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[+-]?(?i:nan|inf(?:inity)?)"
 _PAIR = rf"\(\s*(?:{_NUM})\s*,\s*(?:{_NUM})\s*\)"
-_LIST_RE = re.compile(rf"\s*\[\s*(?:{_PAIR}(?:\s*,\s*{_PAIR})*)?\s*\]\s*")
+# No two whitespace runs may touch across an optional part (`\[\s*(...)?\s*\]` backtracks in O(n^2)).
+_LIST_RE = re.compile(rf"\s*\[\s*(?:{_PAIR}(?:\s*,\s*{_PAIR})*\s*)?\]\s*")
 _NUM_RE = re.compile(_NUM)
-_EOS_RE = re.compile(r"\s*(?:" + "|".join(re.escape(t) for t in EOS_TOKENS) + r")?\s*\Z")
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,8 @@ def parse_output(text: object) -> Parsed:
     points, status = parse_points(text[jo + len(TRAJ_OPEN) : jc])
     head = text[:to] if to >= 0 else text[:jo]
     gap = text[tc + len(THINK_CLOSE) : jo] if to >= 0 else ""
-    exact = not head.strip() and not gap.strip() and _EOS_RE.match(text, jc + len(TRAJ_CLOSE)) is not None
+    tail = text[jc + len(TRAJ_CLOSE) :].strip()  # str.strip, not a regex: a regex tail check was O(n^2)
+    exact = not head.strip() and not gap.strip() and (tail == "" or tail in EOS_TOKENS)
     return Parsed(think, points, status, exact)
 
 

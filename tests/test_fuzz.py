@@ -123,6 +123,8 @@ def test_adversarial_long_inputs_stay_linear():
         "<think>" + "left " * 200_000 + "</think>",
         "<trajectory>[" + "(1, 1), " * 120_000 + "]</trajectory>",
         "<trajectory>[" + "(" * 1_000_000 + "</trajectory>",
+        "<trajectory>[" + " " * 1_000_000 + "x</trajectory>",
+        "<trajectory>[(1, 2)]</trajectory>" + " " * 1_000_000 + "x",
     ]
     for text in cases:
         t0 = time.perf_counter()
