@@ -23,7 +23,7 @@ import numpy as np
 from data.schema import N_FUTURE, PlanningSample, read_samples
 
 from .metrics import COLLISION_MODES, PROTOCOLS, planning_metrics
-from .parse import Parsed, parse_output, points_array
+from .parse import MAX_ABS_COORD, Parsed, parse_output, points_array
 from .rewards import RewardConfig, compute_rewards, trajectory_reward
 
 Prediction = Union[str, Sequence[Sequence[float]]]  # raw text, or 6 (x, y) points
@@ -86,7 +86,11 @@ def match_predictions(
     samples: Sequence[PlanningSample], predictions: Mapping[str, Prediction] | Iterable[tuple[str, Prediction]]
 ) -> tuple[list[Prediction | None], IdReport]:
     """Align predictions to samples -> ([prediction or None per sample], report). The first of repeated ids wins."""
-    items = predictions.items() if isinstance(predictions, Mapping) else predictions
+    if isinstance(predictions, Mapping):
+        items: Iterable = predictions.items()
+    else:  # (id, prediction) pairs, or {"id", "text" | "trajectory"} dicts as in PRED.jsonl
+        items = ((p["id"], p["text"] if "text" in p else p["trajectory"]) if isinstance(p, Mapping) else p
+                 for p in predictions)
     known = {s.id for s in samples}
     first: dict[str, Prediction] = {}
     rep = IdReport()
@@ -101,6 +105,19 @@ def match_predictions(
     rep.missing = [s.id for s, p in zip(samples, aligned) if p is None]
     rep.matched = len(samples) - len(rep.missing)
     return aligned, rep
+
+
+def _points_prediction(sid: str, p: Prediction) -> Parsed:
+    """A point-list prediction: a wrong shape is the caller's bug (ValueError); NaN / far-out values are failures
+    with the parser's statuses, as they would be in text."""
+    pts = np.asarray(p, dtype=np.float64)
+    if pts.shape != (N_FUTURE, 2):
+        raise ValueError(f"prediction for {sid!r}: expected {N_FUTURE} (x, y) points, got shape {pts.shape}")
+    if not np.isfinite(pts).all():
+        return Parsed(None, None, "non_finite")
+    if np.abs(pts).max() > MAX_ABS_COORD:
+        return Parsed(None, None, "out_of_range")
+    return Parsed(None, pts, "ok")
 
 
 def score_predictions(
@@ -119,14 +136,14 @@ def score_predictions(
     aligned, _ = match_predictions(samples, predictions)
     parsed: list[Parsed] = []
     all_text = True
-    for p in aligned:
+    for s, p in zip(samples, aligned):
         if p is None:
             parsed.append(Parsed(None, None, "missing"))
         elif isinstance(p, str):
             parsed.append(parse_output(p))
         else:
             all_text = False
-            parsed.append(Parsed(None, np.asarray(p, dtype=np.float64).reshape(N_FUTURE, 2), "ok"))
+            parsed.append(_points_prediction(s.id, p))
     pts, ok = points_array(parsed)
     m = planning_metrics(pts, ok, samples, protocol, collision)
     if all_text:

@@ -105,3 +105,16 @@ def test_bad_data_file_and_missing_file(tmp_path, capsys):
         f.write('{"id": "broken"}\n')
     assert drive_r1(["score", "--data", data, "--predictions", pred]) == 2
     assert "val.jsonl:4" in capsys.readouterr().err
+
+
+def test_library_inputs_dicts_and_arrays():
+    import numpy as np
+
+    samples = _samples()
+    as_dicts = [{"id": "a", "text": _text(GT)}, {"id": "c", "trajectory": OFF}]
+    assert score_predictions(samples, as_dicts)["parse_failures"] == 1
+    arrays = {"a": np.array(GT), "b": np.full((6, 2), np.nan), "c": np.array(OFF) * 1e4}
+    r = score_predictions(samples, arrays)
+    assert r["parse_failures"] == 2 and r["l2"]["avg"] == 0.0  # NaN and 20 km away fail; 'a' is exact
+    with pytest.raises(ValueError, match="prediction for 'a': expected 6"):
+        score_predictions(samples, {"a": np.zeros((5, 2))})
