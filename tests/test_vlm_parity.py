@@ -110,3 +110,33 @@ def test_unknown_architecture_and_missing_dir(tmp_path):
         load_model(tmp_path)
     with pytest.raises(FileNotFoundError, match="no such checkpoint directory"):
         load_model(tmp_path / "nope")
+
+
+def test_internvl_chat_layout_loads_with_its_keys(tmp_path):
+    """A released-InternVL2-style directory (InternVLChatModel config, keys vision_model./mlp1./language_model.)."""
+    from safetensors.torch import save_file
+
+    from vlm import VLM, preset
+
+    cfg = preset("micro", vocab_size=64)
+    src = VLM(cfg).init_weights()
+    save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(tmp_path / "model.safetensors"))
+    lm, vit = cfg.lm, cfg.vision
+    (tmp_path / "config.json").write_text(json.dumps({
+        "architectures": ["InternVLChatModel"], "downsample_ratio": 0.5, "ps_version": "v2", "select_layer": -1,
+        "template": "Hermes-2",
+        "vision_config": {"architectures": ["InternVisionModel"], "image_size": vit.image_size, "patch_size": 14,
+                          "hidden_size": vit.hidden_size, "num_hidden_layers": vit.num_hidden_layers,
+                          "num_attention_heads": vit.num_attention_heads, "intermediate_size": vit.intermediate_size,
+                          "qk_normalization": False, "norm_type": "layer_norm", "layer_norm_eps": 1e-6,
+                          "use_flash_attn": False, "drop_path_rate": 0.0},
+        "llm_config": {"architectures": ["Qwen2ForCausalLM"], "vocab_size": 64, "hidden_size": lm.hidden_size,
+                       "intermediate_size": lm.intermediate_size, "num_hidden_layers": lm.num_hidden_layers,
+                       "num_attention_heads": lm.num_attention_heads, "num_key_value_heads": lm.num_key_value_heads,
+                       "rope_theta": 5e5, "rms_norm_eps": 1e-6, "max_position_embeddings": 1024,
+                       "tie_word_embeddings": False},
+    }))
+    loaded = load_model(tmp_path)
+    assert loaded.cfg.vision.hidden_size == vit.hidden_size and loaded.cfg.lm.rope_theta == 5e5
+    for k, v in src.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k

@@ -44,6 +44,8 @@ class InternViTConfig:
         """From the `vision_config` block of a released InternVL2 config.json."""
         if cfg.get("qk_normalization"):
             raise ValueError("config.json: vision_config.qk_normalization=true is not supported")
+        if cfg.get("norm_type", "layer_norm") != "layer_norm":
+            raise ValueError(f"config.json: vision_config.norm_type {cfg['norm_type']!r} is not supported")
         keys = ("image_size", "patch_size", "hidden_size", "num_hidden_layers", "num_attention_heads",
                 "intermediate_size", "layer_norm_eps", "initializer_factor")
         return cls(**{k: cfg[k] for k in keys if k in cfg})
