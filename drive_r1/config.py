@@ -1,14 +1,16 @@
 """TOML configs loaded into dataclasses.
 
-Every field is declared with `opt(default, "what it means")`, so its documentation sits where it is declared and
-`describe(cls)` can print it. Loading is strict: an unknown key or a wrongly typed value raises `ConfigError`
+Every field is documented where it is declared: with `opt(default, "what it means")`, or with a trailing
+`# comment` on its line (as `grpo_core` and `rewards` configs do); `describe(cls)` prints either. Loading is strict: an unknown key or a wrongly typed value raises `ConfigError`
 naming the dotted key and the file. `--set a.b=value` overrides are parsed as TOML values (strings may be bare).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
+import re
 import sys
 import types
 import typing
@@ -108,6 +110,13 @@ def _build(cls: type[T], table: dict, prefix: str = "", base: T | None = None) -
             setattr(obj, k, _build(hints[k], v, f"{prefix}{k}.", cur))
         else:
             setattr(obj, k, _coerce(v, hints[k], prefix + k))
+    # Re-run the dataclass's own checks on the final values (they ran on the defaults at construction).
+    for hook in ("__post_init__", "validate"):
+        if callable(getattr(obj, hook, None)):
+            try:
+                getattr(obj, hook)()
+            except ValueError as e:
+                raise ConfigError(f"[{prefix.rstrip('.') or 'top level'}] {e}") from None
     return obj
 
 
@@ -185,17 +194,33 @@ def to_toml(cfg: Any) -> str:
     return "\n".join(out)
 
 
+def _source_comments(cls: type) -> dict[str, str]:
+    """{field: trailing comment} read from the class source (and its dataclass bases)."""
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            src = inspect.getsource(klass)
+        except (OSError, TypeError):
+            continue
+        for m in re.finditer(r"^\s+(\w+)\s*:[^#\n]*#\s*(.+)$", src, flags=re.M):
+            out[m.group(1)] = m.group(2).strip()
+    return out
+
+
 def describe(cls: type, prefix: str = "") -> list[str]:
-    """One line per key: dotted name, type, default and help. Used by `--help-config`."""
+    """One line per key: dotted name, default and help. Used by `--help-config`."""
     lines = []
     hints = typing.get_type_hints(cls)
+    comments = _source_comments(cls)
     inst = cls()
     for f in dataclasses.fields(cls):
         tp = hints[f.name]
+        doc = f.metadata.get("help") or comments.get(f.name, "")
         if dataclasses.is_dataclass(tp):
-            lines.append(f"[{prefix}{f.name}]  {f.metadata.get('help', '')}")
+            lines.append(f"[{prefix}{f.name}]  {doc}")
             lines += describe(tp, f"{prefix}{f.name}.")
         else:
-            default = getattr(inst, f.name)
-            lines.append(f"  {prefix}{f.name} = {default!r}  # {f.metadata.get('help', '')}")
+            lines.append(f"  {prefix}{f.name} = {getattr(inst, f.name)!r}  # {doc}")
     return lines

@@ -75,13 +75,18 @@ def preset(name: str, vocab_size: int | None = None, image_size: int | None = No
                          num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=1024)
         vit = InternViTConfig(image_size=56, patch_size=14, hidden_size=32, num_hidden_layers=2,
                               num_attention_heads=2, intermediate_size=64)
+    elif name == "tiny":  # the CPU demo's default: trains in minutes on 2 cores
+        lm = Qwen2Config(vocab_size=1024, hidden_size=256, intermediate_size=704, num_hidden_layers=4,
+                         num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=2048)
+        vit = InternViTConfig(image_size=112, patch_size=14, hidden_size=128, num_hidden_layers=3,
+                              num_attention_heads=2, intermediate_size=512)
     elif name == "small":
         lm = Qwen2Config(vocab_size=2048, hidden_size=512, intermediate_size=1408, num_hidden_layers=8,
                          num_attention_heads=8, num_key_value_heads=2, max_position_embeddings=4096)
         vit = InternViTConfig(image_size=112, patch_size=14, hidden_size=192, num_hidden_layers=4,
                               num_attention_heads=3, intermediate_size=768)
     else:
-        raise ValueError(f"unknown preset {name!r}; choose 'micro' or 'small'")
+        raise ValueError(f"unknown preset {name!r}; choose 'micro', 'tiny' or 'small'")
     if vocab_size is not None:
         lm.vocab_size = vocab_size
     if image_size is not None:

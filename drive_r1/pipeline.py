@@ -1,0 +1,169 @@
+"""The Drive-R1 pipeline on the built-in world, step by step: what `make data`, `make train-sft`,
+`make train-grpo`, `make eval` and `make demo` run.
+
+    python -m drive_r1.pipeline STEP [--preset tiny] [--runs runs/tiny] [--nproc N]
+
+STEP is one of data, train-sft, train-grpo, eval, demo (all of them, then the results table and pictures).
+Every training and eval step is a `drive-r1` command run as a subprocess (under `torchrun --nproc_per_node N`
+when N > 1) with the preset's TOML config from `configs/PRESET/`, so each step can also be run by hand: the
+command lines are printed. Wall times per step go to RUNS/timings.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from drive_r1.config import load_config
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@dataclass
+class DataStep:
+    train: int = 2000  # synthetic training samples
+    val: int = 200  # synthetic validation samples
+    seed: int = 0  # world seed
+    image_size: int = 112  # rendered image size (px); the model's ViT input size
+
+
+@dataclass
+class PipelineConfig:
+    data: DataStep = field(default_factory=DataStep)  # `make data`
+    quantile: float = 0.5  # fast-and-slow: scenes whose no-CoT error is above this quantile get long CoT
+    baselines: bool = True  # also train the long-only and short-only CoT models (the table's RP-CoT rows)
+    eval_limit: int = 0  # evaluate on the first N val samples (0 = all)
+    eval_batch_size: int = 50  # prompts per generation batch in eval
+    viz_samples: int = 4  # sample pictures written by the demo
+
+
+class Pipeline:
+    def __init__(self, preset: str, runs: Path, nproc: int) -> None:
+        self.preset, self.runs, self.nproc = preset, runs, nproc
+        self.configs = REPO / "configs" / preset
+        if not (self.configs / "pipeline.toml").is_file():
+            known = sorted(p.name for p in (REPO / "configs").iterdir() if (p / "pipeline.toml").is_file())
+            raise SystemExit(f"pipeline: no preset {preset!r} (configs/{preset}/pipeline.toml); known: {known}")
+        self.cfg = load_config(PipelineConfig, self.configs / "pipeline.toml")
+        self.timings_path = runs / "timings.json"
+        self.timings = json.loads(self.timings_path.read_text()) if self.timings_path.is_file() else {}
+
+    # ---- helpers -----------------------------------------------------------------------------------------------
+    def _run(self, name: str, args: list[str], distributed: bool = True) -> None:
+        launcher = [sys.executable, "-m", "drive_r1.cli"]
+        if distributed and self.nproc > 1:
+            launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+                        f"--nproc_per_node={self.nproc}", "-m", "drive_r1.cli"]
+        cmd = launcher + args
+        print(f"\n== {name}: {' '.join(shlex.quote(c) for c in ['drive-r1', *args])}", flush=True)
+        t0 = time.perf_counter()
+        rc = subprocess.call(cmd, cwd=REPO)
+        if rc != 0:
+            raise SystemExit(f"pipeline: step '{name}' failed with exit code {rc}")
+        self.timings[name] = round(time.perf_counter() - t0, 1)
+        self.runs.mkdir(parents=True, exist_ok=True)
+        from data.schema import atomic_write_text
+
+        atomic_write_text(self.timings_path, json.dumps(self.timings, indent=2) + "\n")
+
+    def _train(self, name: str, kind: str, config: str, sets: list[str]) -> None:
+        args = ["train", kind, "--config", str(self.configs / config), "--set", f"out={self.runs / name}"]
+        for s in sets:
+            args += ["--set", s]
+        self._run(name, args)
+
+    @property
+    def data_dir(self) -> Path:
+        return self.runs / "data"
+
+    def model(self, name: str) -> Path:
+        return self.runs / name / "model"
+
+    # ---- the steps ---------------------------------------------------------------------------------------------
+    def data(self) -> None:
+        d = self.cfg.data
+        self._run("data", ["data", "synth", "--out", str(self.data_dir), "--train", str(d.train), "--val",
+                           str(d.val), "--seed", str(d.seed), "--image-size", str(d.image_size)], distributed=False)
+
+    def train_sft(self) -> None:
+        train = f"data.train={self.data_dir / 'train.jsonl'}"
+        self._train("stage1", "sft", "stage1_qa.toml", [train])
+        self._train("nocot", "sft", "nocot.toml", [train, f"model.init={self.model('stage1')}"])
+        stage2 = self.runs / "stage2" / "train.jsonl"
+        self._run("fast-slow", ["data", "fast-slow", "--model", str(self.model("nocot")), "--data",
+                                str(self.data_dir / "train.jsonl"), "--out", str(stage2),
+                                "--quantile", str(self.cfg.quantile)])
+        init = f"model.init={self.model('stage1')}"
+        self._train("cot_mix", "sft", "stage2.toml", [f"data.train={stage2}", init, "target=mix"])
+        if self.cfg.baselines:
+            for mode in ("long", "short"):
+                self._train(f"cot_{mode}", "sft", "stage2.toml", [train, init, f"target={mode}"])
+
+    def train_grpo(self) -> None:
+        self._train("grpo", "grpo", "grpo.toml", [f"data.train={self.data_dir / 'train.jsonl'}",
+                                                 f"model.init={self.model('cot_mix')}"])
+
+    def models(self) -> list[str]:
+        names = ["nocot", "cot_long", "cot_short", "cot_mix", "grpo"]
+        return [n for n in names if self.model(n).is_dir()]
+
+    def eval(self) -> None:
+        for name in self.models():
+            self._run(f"eval {name}", ["eval", "--model", str(self.model(name)), "--data",
+                                       str(self.data_dir / "val.jsonl"), "--both", "--out",
+                                       str(self.runs / "eval" / name), "--limit", str(self.cfg.eval_limit),
+                                       "--batch-size", str(self.cfg.eval_batch_size)])
+        from drive_r1.results import results_table
+
+        table = results_table(self.runs, self.data_dir / "val.jsonl", self.cfg.eval_limit, self.timings)
+        from data.schema import atomic_write_text
+
+        atomic_write_text(self.runs / "results.md", table + "\n")
+        print("\n" + table)
+
+    def viz(self) -> None:
+        preds = self.runs / "eval" / "grpo" / "predictions_image.jsonl"
+        args = ["viz", "--data", str(self.data_dir / "val.jsonl"), "--out", str(self.runs / "pictures"),
+                "--n", str(self.cfg.viz_samples)]
+        if preds.is_file():
+            args += ["--predictions", str(preds), "--metrics", str(self.runs / "grpo" / "train" / "metrics.jsonl")]
+        self._run("viz", args, distributed=False)
+
+
+STEPS = ("data", "train-sft", "train-grpo", "eval", "demo")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m drive_r1.pipeline", description=__doc__.split("\n\n")[0])
+    ap.add_argument("step", choices=STEPS)
+    ap.add_argument("--preset", default="tiny", help="configs/PRESET/ holds the step configs (default tiny)")
+    ap.add_argument("--runs", help="run directory (default runs/PRESET)")
+    ap.add_argument("--nproc", type=int, default=int(os.environ.get("NPROC", "1")),
+                    help="processes per step (torchrun) for training and eval (default 1)")
+    args = ap.parse_args(argv)
+    p = Pipeline(args.preset, Path(args.runs or f"runs/{args.preset}"), args.nproc)
+    t0 = time.perf_counter()
+    if args.step in ("data", "demo"):
+        p.data()
+    if args.step in ("train-sft", "demo"):
+        p.train_sft()
+    if args.step in ("train-grpo", "demo"):
+        p.train_grpo()
+    if args.step in ("eval", "demo"):
+        p.eval()
+    if args.step == "demo":
+        p.viz()
+        total = time.perf_counter() - t0
+        print(f"\ndemo finished in {total / 60:.1f} min; results in {p.runs / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,197 @@
+"""What the SFT, GRPO and eval recipes share: config sections, turning planning samples into model prompts,
+images, and building / loading / saving models.
+
+This module is where `data`, `vlm` and `rewards` meet; `grpo_core` only ever sees `DrivePrompt` objects as opaque
+prompts (the VLM reads their `input_ids` and `pixel_values`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from data.schema import PlanningSample
+from data.text import SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, format_user_prompt
+from drive_r1.config import ConfigError, load_config, to_toml
+from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
+from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE
+
+SYSTEM_PROMPT_QA = "You are a driving assistant. Answer the question about the camera images briefly."
+IMAGE_MODES = ("real", "blank", "drop")
+
+
+@dataclass
+class ModelSection:
+    init: str = ""  # checkpoint directory to start from; "" = a fresh random model of `preset`
+    preset: str = "tiny"  # vlm preset of a fresh model: micro | tiny | small
+    tokenizer: str = ""  # tokenizer.json for a fresh model; "" = train a byte-level BPE on the training text
+    vocab_size: int = 1024  # BPE vocabulary size when a tokenizer is trained
+    image_size: int = 0  # ViT input size of a fresh model; 0 = the preset's
+    freeze_vision: bool = False  # keep the vision encoder (and its projector) fixed during training
+    init_seed: int = 0  # seed of a fresh model's random weights
+
+
+@dataclass
+class DataSection:
+    train: str = ""  # planning samples JSONL to train on
+    val: str = ""  # planning samples JSONL to evaluate on (eval recipe, and the GRPO run's end-of-run check)
+    limit: int = 0  # use only the first N samples of `train` (0 = all)
+
+
+@dataclass
+class DrivePrompt(VLMPrompt):
+    """A VLM prompt that remembers its planning sample, so the reward function can score its completions."""
+
+    sample: PlanningSample | None = None
+
+
+class ImageStore:
+    """Loads each image once, at the model's input size, and keeps it (the world's images are small)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._cache: dict[Path, torch.Tensor] = {}
+
+    def pixels(self, sample: PlanningSample, mode: str = "real") -> torch.Tensor | None:
+        """[n_cameras, 3, S, S] normalised; `blank` gives the same shape with the ImageNet-mean colour (0 after
+        normalisation) so only the visual information is removed; `drop` gives None (no image tokens)."""
+        if mode not in IMAGE_MODES:
+            raise ValueError(f"image mode {mode!r} is not one of {list(IMAGE_MODES)}")
+        if mode == "drop" or not sample.images:
+            return None
+        if mode == "blank":
+            return torch.zeros(len(sample.images), 3, self.size, self.size)
+        out = []
+        for p in sample.image_paths():
+            if p not in self._cache:
+                self._cache[p] = load_image(p, self.size)
+            out.append(self._cache[p])
+        return torch.stack(out)
+
+
+def plan_messages(sample: PlanningSample, cot: bool, with_images: bool) -> list[dict]:
+    return [
+        {"role": "system", "content": SYSTEM_PROMPT if cot else SYSTEM_PROMPT_NO_COT},
+        {"role": "user", "content": format_user_prompt(sample, with_images=with_images)},
+    ]
+
+
+def qa_messages(sample: PlanningSample, question: str) -> list[dict]:
+    cams = "\n".join(f"{im['camera']}: <image>" for im in sample.images)
+    return [{"role": "system", "content": SYSTEM_PROMPT_QA}, {"role": "user", "content": f"{cams}\n{question}"}]
+
+
+def plan_prompt(
+    sample: PlanningSample, tok: Tokenizer, model: VLM, images: ImageStore, cot: bool, image_mode: str = "real"
+) -> DrivePrompt:
+    pix = images.pixels(sample, image_mode)
+    msgs = plan_messages(sample, cot, with_images=pix is not None)
+    ids = encode_prompt(tok, msgs, model.cfg.image_tokens_per_image)
+    return DrivePrompt(ids, pix, sample)
+
+
+def completion_ids(tok: Tokenizer, text: str) -> list[int]:
+    """SFT target ids: the assistant text, then <|im_end|> (as the chat template ends an assistant turn)."""
+    return tok.encode(text) + [tok.im_end_id]
+
+
+def stop_token_ids(tok: Tokenizer) -> tuple[int, ...]:
+    """Generation ends at </trajectory> (nothing may follow it) or at <|im_end|> / end-of-text."""
+    return (tok.token_id(TRAJ_CLOSE), tok.token_id(IM_END), tok.token_id(PAD))
+
+
+def fresh_model(section: ModelSection, tok: Tokenizer) -> VLM:
+    cfg = preset(section.preset, vocab_size=tok.vocab_size, image_size=section.image_size or None)
+    cfg.img_context_token_id = tok.img_context_id
+    cfg.pad_token_id = tok.pad_id
+    cfg.stop_token_ids = stop_token_ids(tok)
+    gen = torch.Generator().manual_seed(section.init_seed)
+    return VLM(cfg).init_weights(generator=gen)
+
+
+def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VLM, Tokenizer]:
+    """The model to train: `init` loaded from disk, or a fresh `preset` with a loaded or newly trained tokenizer."""
+    if section.init:
+        model, tok = load_pretrained(section.init)
+    else:
+        if section.tokenizer:
+            tok = Tokenizer.from_file(section.tokenizer)
+        else:
+            tok = Tokenizer.train_bpe(train_texts, section.vocab_size)
+        model = fresh_model(section, tok)
+    if section.freeze_vision and model.vision_model is not None:
+        model.vision_model.requires_grad_(False)
+        model.mlp1.requires_grad_(False)
+    return model, tok
+
+
+def tokenizer_corpus(samples: Sequence[PlanningSample]) -> list[str]:
+    """Every text a model of this project reads or writes, for BPE training."""
+    from data.text import format_target
+
+    texts = [SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, SYSTEM_PROMPT_QA]
+    for s in samples:
+        texts.append(format_user_prompt(s))
+        texts.append(format_target(s, "none"))
+        texts += list(s.cot.values())
+        texts += [q["q"] + "\n" + q["a"] for q in s.qa]
+    return texts
+
+
+def image_size_of(model: VLM) -> int:
+    return model.cfg.vision.image_size if model.cfg.vision is not None else 0
+
+
+def save_run_model(model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: str) -> Path:
+    """model/ (checkpoint) and config.toml (the resolved recipe config) under the run directory `out`."""
+    out = Path(out)
+    save_pretrained(model, tok, out / "model")
+    from data.schema import atomic_write_text
+
+    atomic_write_text(out / "config.toml", resolved_toml)
+    return out / "model"
+
+
+def parse_recipe_args(prog: str, description: str, cls: type, argv: list[str]):
+    """`--config FILE.toml [--set key=value ...] [--help-config]` -> a resolved recipe config."""
+    import argparse
+
+    from drive_r1.config import describe
+
+    ap = argparse.ArgumentParser(prog=prog, description=description)
+    ap.add_argument("--config", help="TOML config file (see configs/)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    ap.add_argument("--help-config", action="store_true", help="list every config key with its default and meaning")
+    args = ap.parse_args(argv)
+    if args.help_config:
+        print("\n".join(describe(cls)))
+        raise SystemExit(0)
+    return load_config(cls, args.config, args.set)
+
+
+def require(value: str, key: str) -> str:
+    if not value:
+        raise ConfigError(f"config key '{key}' must be set")
+    return value
+
+
+def write_json(path: str | Path, obj) -> None:
+    from data.schema import atomic_write_text
+
+    atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+def rank_zero() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+__all__ = [
+    "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "plan_prompt",
+    "qa_messages", "plan_messages", "stop_token_ids", "save_run_model", "tokenizer_corpus", "parse_recipe_args",
+    "to_toml", "field",
+]

@@ -1,0 +1,170 @@
+"""`drive-r1 eval --model DIR --data VAL.jsonl [--no-image | --both] [--protocol stp3|uniad] [--out DIR]`.
+
+Generates greedily on the samples, writes the predictions JSONL (the input of `drive-r1 score`), and prints the
+paper-layout table. `--no-image` removes the visual information: by default each camera image is replaced by a
+blank one (the ImageNet-mean colour, 0 after normalisation), so the prompt keeps its form and only what the
+images show is gone; `--image-mode drop` removes the image tokens instead. `--both` runs with and without images
+and reports the visual-grounding gap (no-image minus image, for L2 Avg and collision Avg).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Sequence
+
+import tomllib
+import torch
+from tqdm import tqdm
+
+from data.schema import PlanningSample, atomic_write_text, read_samples
+from drive_r1.recipes.common import (
+    IMAGE_MODES,
+    ImageStore,
+    image_size_of,
+    plan_prompt,
+    stop_token_ids,
+    write_json,
+)
+from drive_r1.recipes.grpo import decode_completions
+from grpo_core.dist import DistEnv, init_distributed, shutdown
+from rewards.cli import markdown_table, score_predictions
+from vlm import VLM, SamplingParams, Tokenizer, load_pretrained
+
+
+def model_uses_cot(model_dir: str | Path) -> bool:
+    """A model trained with trajectory-only targets is prompted without CoT. The run's config.toml says which."""
+    cfg = Path(model_dir).parent / "config.toml"
+    if cfg.is_file():
+        recipe = tomllib.loads(cfg.read_text())
+        if "target" in recipe:
+            return recipe["target"] != "none"
+        if "cot" in recipe:
+            return bool(recipe["cot"])
+    return True
+
+
+def generate_predictions(
+    model: VLM,
+    tok: Tokenizer,
+    samples: Sequence[PlanningSample],
+    cot: bool,
+    image_mode: str = "real",
+    batch_size: int = 32,
+    max_new_tokens: int = 256,
+    env: DistEnv | None = None,
+    desc: str = "eval",
+) -> list[dict]:
+    """Greedy completions as [{id, text}] in sample order. Under torchrun each rank generates a shard."""
+    rank, world = (env.rank, env.world_size) if env is not None else (0, 1)
+    mine = list(range(rank, len(samples), world))
+    images = ImageStore(image_size_of(model))
+    params = SamplingParams(max_new_tokens=max_new_tokens, greedy=True, stop_token_ids=stop_token_ids(tok))
+    out: dict[int, str] = {}
+    model.eval()
+    bar = tqdm(total=len(mine), desc=desc, unit="sample", disable=rank != 0, leave=False)
+    with torch.no_grad():
+        for lo in range(0, len(mine), batch_size):
+            idx = mine[lo : lo + batch_size]
+            prompts = [plan_prompt(samples[i], tok, model, images, cot, image_mode) for i in idx]
+            comp = model.generate(model.prepare(prompts), 1, params)
+            for i, text in zip(idx, decode_completions(tok, comp)):
+                out[i] = text
+            bar.update(len(idx))
+    bar.close()
+    if world > 1:
+        gathered: list[dict[int, str]] = [{} for _ in range(world)]
+        torch.distributed.all_gather_object(gathered, out)
+        out = {k: v for part in gathered for k, v in part.items()}
+    return [{"id": samples[i].id, "text": out[i]} for i in range(len(samples))]
+
+
+def write_predictions(path: str | Path, preds: Sequence[dict]) -> None:
+    atomic_write_text(path, "".join(json.dumps(p, ensure_ascii=False) + "\n" for p in preds))
+
+
+def evaluate(
+    model_dir: str,
+    data: str,
+    out: str | None,
+    variants: Sequence[str],
+    protocol: str = "stp3",
+    collision: str = "grid",
+    image_mode: str = "blank",
+    batch_size: int = 32,
+    max_new_tokens: int = 256,
+    limit: int = 0,
+    cot: bool | None = None,
+) -> dict[str, dict]:
+    """{variant: score dict} for variants in {'image', 'no_image'}; predictions and scores written under `out`."""
+    samples = read_samples(data, check_images=True)
+    if limit:
+        samples = samples[:limit]
+    env = init_distributed("auto")
+    model, tok = load_pretrained(model_dir, device=env.device)
+    cot = model_uses_cot(model_dir) if cot is None else cot
+    results = {}
+    for variant in variants:
+        t0 = time.perf_counter()
+        mode = "real" if variant == "image" else image_mode
+        preds = generate_predictions(model, tok, samples, cot, mode, batch_size, max_new_tokens, env, f"eval {variant}")
+        results[variant] = score_predictions(samples, preds, protocol, collision)
+        results[variant]["seconds"] = time.perf_counter() - t0
+        if out and env.is_main:
+            write_predictions(Path(out) / f"predictions_{variant}.jsonl", preds)
+    if len(results) == 2:
+        results["gap"] = grounding_gap(results["image"], results["no_image"])
+    if out and env.is_main:
+        write_json(Path(out) / "scores.json", results)
+    shutdown()
+    return results
+
+
+def grounding_gap(with_image: dict, without: dict) -> dict[str, float | None]:
+    """No-image minus image for L2 Avg (m) and collision Avg (%): how much the model relies on what it sees."""
+    def diff(key: str) -> float | None:
+        a, b = with_image[key]["avg"], without[key]["avg"]
+        return None if a is None or b is None else b - a
+
+    return {"l2_avg": diff("l2"), "collision_avg": diff("collision")}
+
+
+def _signed(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:+.3f}"
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="drive-r1 eval", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True, help="checkpoint directory (a run's model/)")
+    ap.add_argument("--data", required=True, help="planning samples JSONL (the val set)")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--no-image", action="store_true", help="evaluate with the images removed")
+    g.add_argument("--both", action="store_true", help="evaluate with and without images; report the gap")
+    ap.add_argument("--image-mode", choices=[m for m in IMAGE_MODES if m != "real"], default="blank",
+                    help="how images are removed: blank images (default) or no image tokens")
+    ap.add_argument("--protocol", choices=["stp3", "uniad"], default="stp3")
+    ap.add_argument("--collision", choices=["grid", "polygon"], default="grid")
+    ap.add_argument("--out", help="directory for predictions_*.jsonl and scores.json")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--max-new-tokens", type=int, default=256)
+    ap.add_argument("--limit", type=int, default=0, help="evaluate only the first N samples")
+    ap.add_argument("--json", action="store_true", help="print the scores as one JSON object on the last line")
+    args = ap.parse_args(argv)
+    if not Path(args.model).is_dir():
+        raise FileNotFoundError(f"{args.model}: no such model directory")
+    variants = ["image", "no_image"] if args.both else (["no_image"] if args.no_image else ["image"])
+    results = evaluate(args.model, args.data, args.out, variants, args.protocol, args.collision, args.image_mode,
+                       args.batch_size, args.max_new_tokens, args.limit)
+    for v in variants:
+        r = results[v]
+        print(f"\n{v} ({r['n']} samples, {r['parse_failures']} parse failures, {args.protocol}):")
+        print(markdown_table(r, args.collision))
+    if "gap" in results:
+        gap = results["gap"]
+        print(f"\nvisual-grounding gap (no-image minus image): L2 avg {_signed(gap['l2_avg'])} m, "
+              f"collision avg {_signed(gap['collision_avg'])} %")
+    if args.json:
+        print(json.dumps(results))
+    return 0

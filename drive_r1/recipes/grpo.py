@@ -1,0 +1,99 @@
+"""`drive-r1 train grpo --config FILE.toml [--set key=value ...]`: GRPO from an SFT model with the four rewards.
+
+The reward is `rewards.compute_rewards` on the decoded completions: trajectory (T), format (F), repetition
+penalty (R) and meta-action (M), each switchable and weighted under `[rewards]`, so the paper's ablation rows
+(T&F, +R, +M) are configs. `[train]` holds the engine's settings (grpo_core.config.GRPOConfig); the defaults are
+the paper's: G = 6, beta = 0.04, epsilon = 0.2, temperature 0.9, loss_type grpo.
+
+Writes OUT/model, OUT/config.toml and OUT/train/metrics.jsonl. Runs unchanged under `torchrun --nproc_per_node N`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from data.schema import read_samples
+from drive_r1.config import ConfigError, to_toml
+from drive_r1.recipes.common import (
+    DataSection,
+    DrivePrompt,
+    ImageStore,
+    ModelSection,
+    build_or_load,
+    image_size_of,
+    parse_recipe_args,
+    plan_prompt,
+    rank_zero,
+    require,
+    save_run_model,
+    stop_token_ids,
+)
+from grpo_core.config import GRPOConfig
+from grpo_core.dist import init_distributed, shutdown
+from grpo_core.grpo import grpo_train
+from grpo_core.policy import Completions
+from rewards import RewardConfig, compute_rewards
+from vlm import Tokenizer
+
+
+@dataclass
+class GRPORecipe:
+    out: str = ""  # run directory: model/, config.toml, train/metrics.jsonl
+    cot: bool = True  # prompt for reasoning (<think>) before the trajectory; false for a no-CoT policy
+    model: ModelSection = field(default_factory=ModelSection)  # model.init: the stage-2 SFT checkpoint
+    data: DataSection = field(default_factory=DataSection)  # data.train: the prompts (planning samples)
+    rewards: RewardConfig = field(default_factory=RewardConfig)  # T / F / R / M switches and weights
+    train: GRPOConfig = field(default_factory=lambda: GRPOConfig(lr=1e-5, steps=50, prompts_per_step=16))
+
+
+def decode_completions(tok: Tokenizer, c: Completions) -> list[str]:
+    """Each row's generated tokens as text, special tokens kept (the tags are what the format reward reads)."""
+    ids = c.ids.tolist()
+    lengths = c.lengths.tolist()
+    return tok.decode_batch([row[:n] for row, n in zip(ids, lengths)], skip_special_tokens=False)
+
+
+def make_reward_fn(tok: Tokenizer, cfg: RewardConfig):
+    def reward_fn(prompts: Sequence[DrivePrompt], completions: Completions, group_size: int):
+        texts = decode_completions(tok, completions)
+        samples = [p.sample for p in prompts for _ in range(group_size)]  # row p*G+g belongs to prompt p
+        total, comps = compute_rewards(texts, samples, cfg)
+        return np.asarray(total, dtype=np.float64), comps
+
+    return reward_fn
+
+
+def run(recipe: GRPORecipe) -> list[dict]:
+    require(recipe.out, "out")
+    if not recipe.model.init:
+        raise ConfigError("config key 'model.init' must name the SFT checkpoint GRPO starts from")
+    recipe.rewards.require_think = recipe.cot and recipe.rewards.require_think
+    samples = read_samples(require(recipe.data.train, "data.train"), check_images=True)
+    if recipe.data.limit:
+        samples = samples[: recipe.data.limit]
+    env = init_distributed(recipe.train.device, recipe.train.dist_timeout_s)
+    model, tok = build_or_load(recipe.model, [])
+    model.to(env.device)
+    if not recipe.train.stop_token_ids:
+        recipe.train.stop_token_ids = stop_token_ids(tok)
+    images = ImageStore(image_size_of(model))
+    prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
+    recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
+    history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards), recipe.train, env)
+    if rank_zero():
+        save_run_model(model, tok, recipe.out, to_toml(recipe))
+    shutdown()
+    return history
+
+
+def main(argv: list[str]) -> int:
+    recipe = parse_recipe_args("drive-r1 train grpo", __doc__.split("\n\n")[0], GRPORecipe, argv)
+    history = run(recipe)
+    if rank_zero() and history:
+        first, last = history[0], history[-1]
+        print(f"grpo: {len(history)} steps, reward/total {first.get('reward/total_mean', float('nan')):.3f} -> "
+              f"{last.get('reward/total_mean', float('nan')):.3f}; model in {recipe.out}/model")
+    return 0

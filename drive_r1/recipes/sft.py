@@ -1,0 +1,108 @@
+"""`drive-r1 train sft --config FILE.toml [--set key=value ...]`: supervised fine-tuning.
+
+Stages (the `stage` key):
+  qa    stage-1: the domain QA of every sample (answerable only from the images), so the model learns to look;
+  plan  planning targets: `target = none` (trajectory only: the no-CoT model), `short`, `long`, or `mix`
+        (each sample's `cot_mode`, written by `drive-r1 data fast-slow`: the fast-and-slow stage-2 data).
+
+Writes OUT/model (checkpoint), OUT/config.toml (resolved config) and OUT/train/metrics.jsonl. Runs unchanged under
+`torchrun --nproc_per_node N`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from data.schema import read_samples
+from data.text import format_target
+from drive_r1.config import ConfigError, to_toml
+from drive_r1.recipes.common import (
+    DataSection,
+    DrivePrompt,
+    ImageStore,
+    ModelSection,
+    build_or_load,
+    completion_ids,
+    image_size_of,
+    parse_recipe_args,
+    plan_prompt,
+    qa_messages,
+    rank_zero,
+    require,
+    save_run_model,
+    tokenizer_corpus,
+)
+from grpo_core.config import SFTConfig
+from grpo_core.dist import init_distributed, shutdown
+from grpo_core.sft import sft_train
+from vlm import encode_prompt
+
+STAGES = ("qa", "plan")
+TARGETS = ("none", "short", "long", "mix")
+
+
+@dataclass
+class SFTRecipe:
+    out: str = ""  # run directory: model/, config.toml, train/metrics.jsonl
+    stage: str = "plan"  # qa (stage-1 domain QA) | plan (trajectory targets)
+    target: str = "mix"  # for stage plan: none | short | long | mix (per-sample cot_mode)
+    model: ModelSection = field(default_factory=ModelSection)  # what to start from
+    data: DataSection = field(default_factory=DataSection)  # what to train on
+    train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10))
+
+    def validate(self) -> None:
+        if self.stage not in STAGES:
+            raise ValueError(f"stage {self.stage!r} is not one of {list(STAGES)}")
+        if self.target not in TARGETS:
+            raise ValueError(f"target {self.target!r} is not one of {list(TARGETS)}")
+
+
+def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple[DrivePrompt, list[int]]]:
+    images = ImageStore(image_size_of(model))
+    n_img = model.cfg.image_tokens_per_image
+    examples = []
+    for s in samples:
+        if recipe.stage == "qa":
+            for qa in s.qa:
+                ids = encode_prompt(tok, qa_messages(s, qa["q"]), n_img)
+                examples.append((DrivePrompt(ids, images.pixels(s), s), completion_ids(tok, qa["a"])))
+            continue
+        mode = recipe.target
+        if mode == "mix":
+            if s.cot_mode is None:
+                raise ConfigError(
+                    f"{recipe.data.train}: sample {s.id} has no 'cot_mode'; target = 'mix' needs the fast-and-slow "
+                    "data written by `drive-r1 data fast-slow`"
+                )
+            mode = s.cot_mode
+        prompt = plan_prompt(s, tok, model, images, cot=mode != "none")
+        examples.append((prompt, completion_ids(tok, format_target(s, mode))))
+    if not examples:
+        raise ConfigError(f"{recipe.data.train}: no training examples for stage {recipe.stage!r}")
+    return examples
+
+
+def run(recipe: SFTRecipe) -> list[dict]:
+    require(recipe.out, "out")
+    samples = read_samples(require(recipe.data.train, "data.train"), check_images=True)
+    if recipe.data.limit:
+        samples = samples[: recipe.data.limit]
+    env = init_distributed(recipe.train.device, recipe.train.dist_timeout_s)
+    model, tok = build_or_load(recipe.model, tokenizer_corpus(samples))
+    model.to(env.device)
+    examples = build_examples(recipe, samples, tok, model)
+    recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
+    history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
+    if rank_zero():
+        save_run_model(model, tok, recipe.out, to_toml(recipe))
+    shutdown()
+    return history
+
+
+def main(argv: list[str]) -> int:
+    recipe = parse_recipe_args("drive-r1 train sft", __doc__.split("\n\n")[0], SFTRecipe, argv)
+    history = run(recipe)
+    if rank_zero() and history:
+        print(f"sft {recipe.stage}/{recipe.target}: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> "
+              f"{history[-1]['train/loss']:.3f}; model in {recipe.out}/model")
+    return 0

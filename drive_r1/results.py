@@ -1,0 +1,61 @@
+"""The built-in world's version of the paper's Table 2, from a pipeline run's eval scores.
+
+Rows: constant-velocity extrapolation; the history-only model (the no-CoT model with its images removed); no-CoT
+SFT; RP-CoT SFT with long CoT only, short CoT only, and fast-and-slow; and fast-and-slow + GRPO. Every model row
+also shows its L2 Avg without images and the visual-grounding gap (no-image minus image).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from data.baselines import constant_velocity
+from data.schema import read_samples
+from rewards.cli import score_predictions
+
+ROWS = (
+    ("history-only (no-CoT, images removed)", "nocot", "no_image"),
+    ("no-CoT SFT", "nocot", "image"),
+    ("RP-CoT SFT, long only", "cot_long", "image"),
+    ("RP-CoT SFT, short only", "cot_short", "image"),
+    ("RP-CoT SFT, fast-and-slow", "cot_mix", "image"),
+    ("fast-and-slow + GRPO (Drive-R1)", "grpo", "image"),
+)
+
+
+def _f(v: float | None, digits: int = 2) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _row(name: str, r: dict, no_image: dict | None) -> str:
+    l2, col = r["l2"], r["collision"]
+    cells = [name] + [_f(l2[k]) for k in ("1s", "2s", "3s", "avg")] + [_f(col[k]) for k in ("1s", "2s", "3s", "avg")]
+    if no_image is not None:
+        gap = None if l2["avg"] is None or no_image["l2"]["avg"] is None else no_image["l2"]["avg"] - l2["avg"]
+        cells += [_f(no_image["l2"]["avg"]), "–" if gap is None else f"{gap:+.2f}"]
+    else:
+        cells += ["–", "–"]
+    cells += [str(r["parse_failures"]), _f(r["rewards"].get("total"), 3) if "total" in r["rewards"] else "–"]
+    return "| " + " | ".join(cells) + " |"
+
+
+def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = None) -> str:
+    samples = read_samples(val)
+    if limit:
+        samples = samples[:limit]
+    cv = score_predictions(samples, {s.id: constant_velocity(s) for s in samples})
+    head = ("| method | L2 1s | L2 2s | L2 3s | L2 Avg | Col 1s | Col 2s | Col 3s | Col Avg | L2 Avg no-image "
+            "| grounding gap | parse fail | reward |")
+    lines = [f"ST-P3 protocol, {len(samples)} val samples; L2 in m, collision in %.", "", head,
+             "|" + "---|" * 13, _row("constant velocity", cv, None)]
+    for name, model, variant in ROWS:
+        path = runs / "eval" / model / "scores.json"
+        if not path.is_file():
+            continue
+        scores = json.loads(path.read_text())
+        other = scores.get("no_image") if variant == "image" else None
+        lines.append(_row(name, scores[variant], other))
+    if timings:
+        lines += ["", "| step | wall time (s) |", "|---|---|"] + [f"| {k} | {v:.0f} |" for k, v in timings.items()]
+    return "\n".join(lines)

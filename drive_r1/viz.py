@@ -1,0 +1,158 @@
+"""`drive-r1 viz`: pictures of predictions and of training curves.
+
+Each sample picture shows the first camera image beside a bird's-eye plot (history, GT future, prediction, agent
+boxes now and along their futures) and the model's reasoning text. With `--metrics RUN/metrics.jsonl` it also
+plots the reward and KL curves of a GRPO run. matplotlib comes from the `plot` extra.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import textwrap
+from pathlib import Path
+
+from data.schema import DataError, read_samples
+
+
+def _plt():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise ValueError("drive-r1 viz needs matplotlib: pip install 'drive-r1[plot]'") from None
+    return plt
+
+
+def read_predictions(path: str | Path) -> dict[str, dict]:
+    """{id: record} from a predictions JSONL; a bad line raises naming the file and line."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    out = {}
+    with open(path, encoding="utf-8") as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise DataError(f"{path}:{lineno}: not valid JSON ({e.msg})") from None
+            if not isinstance(rec, dict) or not isinstance(rec.get("id"), str):
+                raise DataError(f"{path}:{lineno}: field 'id': missing or not a string")
+            out[rec["id"]] = rec
+    return out
+
+
+def _box(x: float, y: float, yaw: float, length: float, width: float) -> tuple[list[float], list[float]]:
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = [(length / 2, width / 2), (length / 2, -width / 2), (-length / 2, -width / 2), (-length / 2, width / 2)]
+    xs = [x + c * a - s * b for a, b in corners]
+    ys = [y + s * a + c * b for a, b in corners]
+    return xs + xs[:1], ys + ys[:1]
+
+
+def draw_sample(sample, pred: dict | None, path: Path) -> None:
+    from PIL import Image
+
+    from rewards.parse import parse_output
+
+    plt = _plt()
+    fig, (ax_img, ax_bev, ax_txt) = plt.subplots(1, 3, figsize=(13, 4.6), gridspec_kw={"width_ratios": [1, 1, 1.2]})
+    paths = sample.image_paths()
+    if paths and paths[0].is_file():
+        ax_img.imshow(Image.open(paths[0]).convert("RGB"))
+        ax_img.set_title(sample.images[0]["camera"])
+    ax_img.axis("off")
+
+    # Bird's-eye view: plot x forward as up, y left as left, i.e. plot (-y, x).
+    for a in sample.agents:
+        colour = "tab:orange" if a.category == "pedestrian" else "tab:blue"
+        bx, by = _box(*a.pose, *a.size)
+        ax_bev.fill([-v for v in by], bx, color=colour, alpha=0.5)
+        fut = [p for p in a.future if p is not None]
+        if fut:
+            ax_bev.plot([-p[1] for p in fut], [p[0] for p in fut], ":", color=colour, lw=1)
+    hist = sample.ego_history + [[0.0, 0.0]]
+    ax_bev.plot([-p[1] for p in hist], [p[0] for p in hist], "k.-", label="history")
+    ax_bev.plot([0] + [-p[1] for p in sample.future], [0] + [p[0] for p in sample.future], "g.-", label="GT")
+    text = "(no prediction)"
+    if pred is not None:
+        points = pred.get("trajectory")
+        if "text" in pred:
+            parsed = parse_output(pred["text"])
+            points = None if parsed.points is None else parsed.points.tolist()
+            text = pred["text"]
+        if points is not None:
+            ax_bev.plot([0] + [-p[1] for p in points], [0] + [p[0] for p in points], "r.-", label="prediction")
+    ex, ey = _box(0.5, 0.0, 0.0, 4.084, 1.85)
+    ax_bev.fill([-v for v in ey], ex, color="k", alpha=0.3)
+    ax_bev.set_xlim(-25, 25)
+    ax_bev.set_ylim(-12, 45)
+    ax_bev.set_aspect("equal")
+    ax_bev.legend(loc="lower right", fontsize=7)
+    ax_bev.set_title(f"{sample.id}  command {sample.command}")
+    ax_txt.axis("off")
+    wrapped = "\n".join(textwrap.fill(p, 60) for p in text.split("\n"))
+    gt = f"GT meta-action: {sample.meta_action['lateral']}, {sample.meta_action['longitudinal']}"
+    ax_txt.text(0, 1, gt + "\n\n" + wrapped, va="top", fontsize=7, family="monospace", transform=ax_txt.transAxes)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_curves(metrics_path: str | Path, path: Path) -> list[str]:
+    """Reward (total and per component) and KL against step from a GRPO metrics JSONL. Returns the keys drawn."""
+    plt = _plt()
+    rows = [json.loads(line) for line in Path(metrics_path).read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if "step" in r]
+    if not rows:
+        raise ValueError(f"{metrics_path}: no metric rows with a 'step' key")
+    reward_keys = sorted(k for k in rows[0] if k.startswith("reward/") and k.endswith("mean"))
+    kl_keys = [k for k in rows[0] if k.split("/")[-1] in ("kl", "kl_mean")]
+    fig, (ax_r, ax_k) = plt.subplots(1, 2, figsize=(11, 4))
+    steps = [r["step"] for r in rows]
+    for k in reward_keys:
+        ax_r.plot(steps, [r.get(k, float("nan")) for r in rows], label=k, lw=2 if "total" in k else 1)
+    ax_r.set_xlabel("step")
+    ax_r.set_title("reward")
+    ax_r.legend(fontsize=7)
+    for k in kl_keys:
+        ax_k.plot(steps, [r.get(k, float("nan")) for r in rows], label=k)
+    ax_k.set_xlabel("step")
+    ax_k.set_title("KL to reference (k3)")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return reward_keys + kl_keys
+
+
+def _save(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="drive-r1 viz", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, help="planning samples JSONL (the val set)")
+    ap.add_argument("--predictions", help="predictions JSONL ({id, text} or {id, trajectory} lines)")
+    ap.add_argument("--metrics", help="a GRPO run's metrics.jsonl: also plot reward and KL curves")
+    ap.add_argument("--out", required=True, help="output directory for the PNGs")
+    ap.add_argument("--n", type=int, default=4, help="number of samples to draw (default 4)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    samples = read_samples(args.data)
+    preds = read_predictions(args.predictions) if args.predictions else {}
+    for s in samples[: max(args.n, 0)]:
+        draw_sample(s, preds.get(s.id), out / f"sample_{s.id}.png")
+    print(f"wrote {min(args.n, len(samples))} sample pictures to {out}")
+    if args.metrics:
+        keys = plot_curves(args.metrics, out / "grpo_curves.png")
+        print(f"wrote {out / 'grpo_curves.png'} ({', '.join(keys)})")
+    return 0
