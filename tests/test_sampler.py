@@ -195,3 +195,19 @@ def test_sample_categorical_matches_probabilities():
     one_hot = torch.zeros(3, 7)
     one_hot[torch.arange(3), torch.tensor([0, 6, 3])] = 1.0
     assert sample_categorical(one_hot, None).tolist() == [0, 6, 3]
+
+
+def test_bf16_model_samples_and_recomputes_consistently(setup):
+    model, _, prompts = setup
+    half, _ = _model()
+    half = half.to(torch.bfloat16)
+    ctx = half.prepare(prompts)
+    out = half.generate(ctx, 2, SamplingParams(max_new_tokens=6, temperature=1.0), torch.Generator().manual_seed(0))
+    assert out.logprobs.dtype == torch.float32 and torch.isfinite(out.logprobs).all()
+    with torch.no_grad():
+        h = half.completion_hidden(ctx, torch.arange(3).repeat_interleave(2), out.ids, out.mask)
+        logp = torch.log_softmax((h @ half.output_embedding().T).float(), -1).gather(-1, out.ids[..., None])[..., 0]
+        ref = model.completion_hidden(model.prepare(prompts), torch.arange(3).repeat_interleave(2), out.ids, out.mask)
+        ref_logp = torch.log_softmax(ref @ model.output_embedding().T, -1).gather(-1, out.ids[..., None])[..., 0]
+    assert (logp - out.logprobs).abs().max().item() < 0.05  # bf16 rounding only (0.011 seen)
+    assert (out.logprobs - ref_logp).abs().max().item() < 0.08  # and close to the fp32 model on the same text
