@@ -166,7 +166,17 @@ def covers(px: np.ndarray, py: np.ndarray, qx: np.ndarray, qy: np.ndarray, size:
 
 
 def rasterise(qx, qy, shape=(GRID_N, GRID_N)) -> np.ndarray:
-    """A full occupancy grid for one polygon (slow path, for tests and plots): bool [rows, cols]."""
-    rows, cols = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-    hit = covers(cols.ravel(), rows.ravel(), np.asarray(qx), np.asarray(qy), size=shape[0])
-    return hit.reshape(shape)
+    """A full occupancy grid for one polygon (slow path, for tests and plots): bool [rows, cols].
+
+    Only cells inside the vertices' bounding box are tested: cv2 writes nothing outside it.
+    """
+    qx, qy = np.asarray(qx), np.asarray(qy)
+    grid = np.zeros(shape, dtype=bool)
+    r0, r1 = max(int(qy.min()), 0), min(int(qy.max()), shape[0] - 1)
+    c0, c1 = max(int(qx.min()), 0), min(int(qx.max()), shape[1] - 1)
+    if r0 > r1 or c0 > c1:
+        return grid
+    rows, cols = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
+    hit = covers(cols.ravel(), rows.ravel(), qx, qy, size=shape[0])
+    grid[r0 : r1 + 1, c0 : c1 + 1] = hit.reshape(rows.shape)
+    return grid

@@ -137,7 +137,7 @@ def _stp3_reference(traj, gt, agents_per_step):
 def test_grid_collisions_match_a_literal_stp3_port():
     rng = np.random.default_rng(7)
     samples, preds, refs = [], [], []
-    for i in range(12):
+    for i in range(40):
         gt = np.cumsum(rng.normal([2.0 + 8.0 * (i % 3 == 0), 0.0], [1.0, 0.6], (6, 2)), 0)  # some leave the grid
         pred = gt + rng.normal(0, 1.0, (6, 2))
         ags, per_step = [], [[] for _ in range(6)]
@@ -159,5 +159,5 @@ def test_grid_collisions_match_a_literal_stp3_port():
     got_gt = grid_collisions(np.array([s.future for s in samples]), boxes, present)
     np.testing.assert_array_equal(got_pred, np.array([r[0] for r in refs]))
     np.testing.assert_array_equal(got_gt, np.array([r[1] for r in refs]))
-    assert 10 < got_pred.sum() < 62 and 10 < got_gt.sum() < 62  # the scenes exercise both outcomes
+    assert 0.1 < got_pred.mean() < 0.9 and 0.1 < got_gt.mean() < 0.9  # the scenes exercise both outcomes
     assert (np.array(preds)[..., 0] > 52).any()  # and the clipping to the grid border
