@@ -6,12 +6,12 @@ PYTHON  := $(BIN)/python
 # The CPU build of torch 2.13.0 that lies on this machine's disk. An unpinned torch would pull a CUDA build.
 TORCH_PIN ?= torch==2.13.0
 STAMP   := $(VENV)/.installed
-PRESET  ?= small
+PRESET  ?= tiny
 RUNS    ?= runs/$(PRESET)
-DATA    ?= $(RUNS)/data
 NPROC   ?= 1
+PIPE    := $(PYTHON) -m drive_r1.pipeline --preset $(PRESET) --runs $(RUNS) --nproc $(NPROC)
 
-.PHONY: setup test lint demo data train-sft train-grpo eval bench clean
+.PHONY: setup test lint demo data train-sft train-grpo eval bench bench-setup clean
 
 setup: $(STAMP)
 
@@ -33,9 +33,24 @@ bench-setup: setup
 
 bench: bench-setup
 	$(PYTHON) -m bench.generate
+	$(PYTHON) -m bench.score
+	$(PYTHON) -m bench.grpo_step
+
+# The Drive-R1 pipeline on the built-in world (configs/$(PRESET)/). NPROC=2 runs each step under torchrun.
+data: setup
+	$(PIPE) data
+
+train-sft: setup
+	$(PIPE) train-sft
+
+train-grpo: setup
+	$(PIPE) train-grpo
+
+eval: setup
+	$(PIPE) eval
 
 demo: setup
-	$(PYTHON) -m drive_r1.demo --preset $(PRESET) --out $(RUNS)
+	$(PIPE) demo
 
 clean:
 	rm -rf runs .pytest_cache

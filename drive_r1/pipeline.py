@@ -41,6 +41,7 @@ class PipelineConfig:
     baselines: bool = True  # also train the long-only and short-only CoT models (the table's RP-CoT rows)
     eval_limit: int = 0  # evaluate on the first N val samples (0 = all)
     eval_batch_size: int = 50  # prompts per generation batch in eval
+    eval_max_new_tokens: int = 256  # generation budget per val sample
     viz_samples: int = 4  # sample pictures written by the demo
 
 
@@ -119,7 +120,8 @@ class Pipeline:
             self._run(f"eval {name}", ["eval", "--model", str(self.model(name)), "--data",
                                        str(self.data_dir / "val.jsonl"), "--both", "--out",
                                        str(self.runs / "eval" / name), "--limit", str(self.cfg.eval_limit),
-                                       "--batch-size", str(self.cfg.eval_batch_size)])
+                                       "--batch-size", str(self.cfg.eval_batch_size),
+                                       "--max-new-tokens", str(self.cfg.eval_max_new_tokens)])
         from drive_r1.results import results_table
 
         table = results_table(self.runs, self.data_dir / "val.jsonl", self.cfg.eval_limit, self.timings)

@@ -1,0 +1,70 @@
+"""The whole Drive-R1 pipeline at toy size (micro model, a few steps per stage), as `make demo` runs it."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SFT_STAGES = ("stage1", "nocot", "cot_mix", "cot_long", "cot_short")
+MODELS = ("nocot", "cot_long", "cot_short", "cot_mix", "grpo")
+
+
+def _metrics(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("demo")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "drive_r1.pipeline", "demo", "--preset", "micro", "--runs",
+                           str(runs)], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return runs, proc.stdout
+
+
+def test_every_artefact_exists(demo_run):
+    runs, out = demo_run
+    for split in ("train", "val"):
+        assert (runs / "data" / f"{split}.jsonl").is_file()
+    for name in (*SFT_STAGES, "grpo"):
+        for f in ("config.json", "model.safetensors", "tokenizer.json"):
+            assert (runs / name / "model" / f).is_file(), f"{name}/model/{f}"
+        assert (runs / name / "config.toml").is_file()
+        assert (runs / name / "train" / "metrics.jsonl").is_file()
+    stage2 = [json.loads(line) for line in (runs / "stage2" / "train.jsonl").read_text().splitlines()]
+    assert {s["cot_mode"] for s in stage2} <= {"short", "long"} and len(stage2) == 40
+    for name in MODELS:
+        for v in ("image", "no_image"):
+            assert (runs / "eval" / name / f"predictions_{v}.jsonl").is_file()
+        scores = json.loads((runs / "eval" / name / "scores.json").read_text())
+        assert set(scores) == {"image", "no_image", "gap"} and scores["image"]["n"] == 8
+    results = (runs / "results.md").read_text()
+    assert "constant velocity" in results and "fast-and-slow + GRPO" in results
+    assert (runs / "pictures" / "grpo_curves.png").stat().st_size > 1000
+    assert len(list((runs / "pictures").glob("sample_*.png"))) == 1
+    timings = json.loads((runs / "timings.json").read_text())
+    assert {"data", "stage1", "nocot", "fast-slow", "cot_mix", "grpo", "eval grpo"} <= set(timings)
+    assert "demo finished" in out
+
+
+@pytest.mark.parametrize("stage", SFT_STAGES)
+def test_sft_losses_finite_and_drop(demo_run, stage):
+    rows = _metrics(demo_run[0] / stage / "train" / "metrics.jsonl")
+    losses = [r["train/loss"] for r in rows]
+    assert len(losses) == 6 and all(math.isfinite(v) for v in losses)
+    assert losses[-1] < losses[0] - 0.1, losses
+
+
+def test_grpo_metrics_finite(demo_run):
+    rows = _metrics(demo_run[0] / "grpo" / "train" / "metrics.jsonl")
+    assert len(rows) == 6
+    for r in rows:
+        for k in ("reward/total_mean", "train/loss", "train/kl", "train/grad_norm", "completion/length_mean"):
+            assert math.isfinite(r[k]), (k, r[k])
+    assert all(r["completion/length_mean"] > 0 for r in rows)
