@@ -10,6 +10,7 @@ lanes around a forward-moving ego, so the collision test does real work.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import statistics
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.schema import Agent, PlanningSample, write_jsonl
+from data.schema import Agent, PlanningSample, read_samples, write_jsonl
 from data.text import format_decision, format_trajectory
 from rewards.cli import main as score_main
 from rewards.cli import score_predictions
@@ -53,13 +54,20 @@ def synthetic(n: int, n_agents: int, seed: int = 0) -> tuple[list[PlanningSample
     return samples, preds
 
 
-def timed(fn, repeats: int) -> list[float]:
-    out = []
+def timed(fn, repeats: int) -> tuple[list[float], list[float]]:
+    """-> (wall seconds, process CPU seconds) per run. On a shared box the CPU time is the steadier number."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        out.append(time.perf_counter() - t0)
-    return out
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return wall, cpu
+
+
+def _summary(wall: list[float], cpu: list[float]) -> str:
+    return (f"median {statistics.median(wall):.2f} s wall, {statistics.median(cpu):.2f} s cpu "
+            f"(wall runs {', '.join(f'{t:.2f}' for t in wall)})")
 
 
 def main() -> None:
@@ -73,22 +81,19 @@ def main() -> None:
           f"{os.cpu_count()} cpus, python {platform.python_version()}")
     for mode in ("grid", "polygon"):
         res = {}
-        times = timed(lambda: res.update(score_predictions(samples, preds, "stp3", mode)), args.repeats)  # noqa: B023
-        print(f"score_predictions stp3/{mode}: median {statistics.median(times):.2f} s "
-              f"(runs {', '.join(f'{t:.2f}' for t in times)}); L2 avg {res['l2']['avg']:.3f} m, "
+        wall, cpu = timed(lambda: res.update(score_predictions(samples, preds, "stp3", mode)), args.repeats)  # noqa: B023
+        print(f"score_predictions stp3/{mode}: {_summary(wall, cpu)}; L2 avg {res['l2']['avg']:.3f} m, "
               f"collision avg {res['collision']['avg']:.3f} %")
     with tempfile.TemporaryDirectory() as d:
         val, pred = Path(d) / "val.jsonl", Path(d) / "pred.jsonl"
         write_jsonl(val, samples)
         write_jsonl(pred, [{"id": k, "text": v} for k, v in preds.items()])
         argv = ["--data", str(val), "--predictions", str(pred), "--json"]
-        devnull = open(os.devnull, "w")
-        import contextlib
-
-        with contextlib.redirect_stdout(devnull), contextlib.redirect_stderr(devnull):
-            times = timed(lambda: score_main(argv), args.repeats)
-        print(f"drive-r1 score (read + validate + score, grid): median {statistics.median(times):.2f} s "
-              f"(runs {', '.join(f'{t:.2f}' for t in times)})")
+        with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull), contextlib.redirect_stderr(devnull):
+            wall, cpu = timed(lambda: score_main(argv), args.repeats)
+        print(f"drive-r1 score (read + validate + score, grid): {_summary(wall, cpu)}")
+        wall, cpu = timed(lambda: read_samples(val), args.repeats)
+        print(f"  of which data.schema.read_samples: {_summary(wall, cpu)}")
 
 
 if __name__ == "__main__":

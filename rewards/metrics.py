@@ -26,9 +26,11 @@ import shapely
 from data.schema import HUMAN_CATEGORIES, N_FUTURE, VEHICLE_CATEGORIES, PlanningSample
 
 from .raster import (
+    BX,
     EGO_FORWARD_OFFSET,
     EGO_LENGTH,
     EGO_WIDTH,
+    GRID_RES,
     agent_polygon_cells,
     box_corners,
     covers,
@@ -84,31 +86,25 @@ def agent_arrays(samples: Sequence[PlanningSample], categories: Sequence[str]) -
     return boxes, present
 
 
-def agent_cells(boxes: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """boxes [B, A, 6, 5] -> [B, A, 6, 4, 2] int (row, col) polygon vertices on the grid (absent agents: anything)."""
-    b0 = np.where(present[..., None], boxes, 0.0)
-    return agent_polygon_cells(box_corners(b0[..., 0], b0[..., 1], b0[..., 2], b0[..., 3], b0[..., 4]))
-
-
-def grid_collisions(
-    traj: np.ndarray, boxes: np.ndarray, present: np.ndarray, poly: np.ndarray | None = None
-) -> np.ndarray:
-    """ST-P3 box collision. traj [B, 6, 2], boxes [B, A, 6, 5], present [B, A, 6] -> [B, 6] bool.
-
-    `poly` = agent_cells(boxes, present) may be passed in to share it between the predicted and the GT pass.
-    """
+def grid_collisions(traj: np.ndarray, boxes: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """ST-P3 box collision. traj [B, 6, 2], boxes [B, A, 6, 5], present [B, A, 6] -> [B, 6] bool."""
     cells = shift_ego_cells(traj)  # [B, 6, 32, 2] (row, col)
-    lo, hi = cells.min(-2), cells.max(-2)  # [B, 6, 2] the (clipped) ego cell bounds
-    poly = agent_cells(boxes, present) if poly is None else poly  # [B, A, 6, 4, 2]
-    plo, phi = poly.min(-2), poly.max(-2)  # [B, A, 6, 2]; cv2 never writes outside the vertices' bounding box
-    cand = present & (plo <= hi[:, None]).all(-1) & (phi >= lo[:, None]).all(-1)  # [B, A, 6]
+    lo, hi = cells.min(-2)[:, None], cells.max(-2)[:, None]  # [B, 1, 6, 2] the (clipped) ego cell bounds
+    # Coarse filter on each box's analytic extent, one cell wider than its rounded corners can reach, so that only
+    # the few boxes near the ego box get corners, rounding and the exact cv2 cell test.
+    x, y, yaw, length, width = (boxes[..., k] for k in range(5))  # [B, A, 6]; NaN where absent
+    c, s = np.abs(np.cos(yaw)), np.abs(np.sin(yaw))
+    ext = np.stack([c * length + s * width, s * length + c * width], -1) / (2 * GRID_RES)  # [B, A, 6, 2] cells
+    centre = (np.stack([x, y], -1) - BX) / GRID_RES + 0.5
+    cand = present & ((centre - ext - 1 <= hi) & (centre + ext + 1 >= lo)).all(-1)  # [B, A, 6]
     bi, ai, ti = np.nonzero(cand)
     hit = np.zeros(traj.shape[:2], dtype=bool)
-    for s in range(0, len(bi), _CHUNK):
-        b, a, t = bi[s : s + _CHUNK], ai[s : s + _CHUNK], ti[s : s + _CHUNK]
-        c, q = cells[b, t], poly[b, a, t]  # [K, 32, 2], [K, 4, 2]
+    for k in range(0, len(bi), _CHUNK):
+        b, a, t = bi[k : k + _CHUNK], ai[k : k + _CHUNK], ti[k : k + _CHUNK]
+        q = agent_polygon_cells(box_corners(*(boxes[b, a, t, j] for j in range(5))))  # [K, 4, 2] (row, col)
+        ego = cells[b, t]  # [K, 32, 2]
         # cv2 image coordinates: x = column, y = row.
-        any_cell = covers(c[..., 1], c[..., 0], q[..., 1], q[..., 0]).any(-1)  # [K]
+        any_cell = covers(ego[..., 1], ego[..., 0], q[..., 1], q[..., 0]).any(-1)  # [K]
         np.logical_or.at(hit, (b, t), any_cell)
     return hit
 
@@ -179,11 +175,8 @@ def planning_metrics(
     pred = np.where(pred_ok[:, None, None], pred, gt)  # failed rows are never counted; keep them finite
     l2 = np.hypot(*(pred - gt).transpose(2, 0, 1))  # [B, 6]
     boxes, present = agent_arrays(samples, cats)
-    if collision == "grid":
-        poly = agent_cells(boxes, present)
-        pred_hit, gt_hit = (grid_collisions(tr, boxes, present, poly) for tr in (pred, gt))
-    else:
-        pred_hit, gt_hit = (polygon_collisions(tr, boxes, present) for tr in (pred, gt))
+    collide = grid_collisions if collision == "grid" else polygon_collisions
+    pred_hit, gt_hit = collide(pred, boxes, present), collide(gt, boxes, present)
     col = pred_hit & ~gt_hit  # a step where the GT box already overlaps an agent cannot count as a collision
     n_t = counted.sum(0)  # [6]
     with np.errstate(invalid="ignore", divide="ignore"):
