@@ -17,7 +17,7 @@ from grpo_core.losses import LOSS_TYPES, SCALE_REWARDS
 class TrainConfig:
     steps: int = 100  # optimizer-level training steps (GRPO: rollout batches; each gives `mu` updates)
     seed: int = 0  # data order, sampling and any model randomness derive from this
-    micro_batch_size: int = 8  # rows per forward/backward; the step's gradient does not depend on it
+    micro_batch_size: int = 8  # rows per forward/backward (GRPO: rounded down to whole groups); no effect on the gradient
     # optimizer and schedule
     lr: float = 1e-6
     weight_decay: float = 0.0  # applied to >= 2-D weights only; norms and biases never decay

@@ -44,11 +44,21 @@ def _sync(device: torch.device) -> float:
     return time.perf_counter()
 
 
+def rows_per_micro(cfg: GRPOConfig) -> int:
+    """Micro-batch rows, rounded down to whole groups when at least one group fits.
+
+    Rows of one group share a prompt; a micro-batch that holds whole groups runs each prompt prefix once per pass
+    instead of once in each micro-batch a group straddles. The gradient does not depend on this choice.
+    """
+    g = cfg.group_size
+    return cfg.micro_batch_size // g * g if cfg.micro_batch_size >= g else cfg.micro_batch_size
+
+
 def _no_grad_logprobs(model: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig) -> torch.Tensor:
     dtype = torch.promote_types(model.output_embedding().dtype, torch.float32)  # fp64 models keep fp64
     out = torch.zeros(b.ids.shape, dtype=dtype, device=b.ids.device)
     with torch.no_grad(), autocast(b.ids.device, cfg.bf16):
-        for sl in micro_slices(b.ids.shape[0], cfg.micro_batch_size):
+        for sl in micro_slices(b.ids.shape[0], rows_per_micro(cfg)):
             out[sl] = policy_logprobs(
                 model, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk
             )[0]
@@ -65,7 +75,7 @@ def grpo_update(policy: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig, denom: 
     device = b.ids.device
     for k in ("kl", "clip_low", "clip_high", "tokens", "entropy_sum"):
         sums.add(f"train/{k}", 0.0)  # every rank reduces the same keys, even with no rows left
-    for sl in micro_slices(b.ids.shape[0], cfg.micro_batch_size):
+    for sl in micro_slices(b.ids.shape[0], rows_per_micro(cfg)):
         mask = b.loss_mask[sl]
         if not bool(mask.any()):
             continue  # nothing to learn from these rows; grads stay as they are

@@ -155,6 +155,9 @@ class Run:
         }
 
 
+_RESUME_FREE = {"steps", "out_dir", "resume", "progress", "save_every", "keep_last"}  # may change on resume
+
+
 def start_run(
     env: DistEnv,
     cfg: TrainConfig,
@@ -171,6 +174,10 @@ def start_run(
         run.step, run.cursor = int(doc["step"]), int(doc["data_cursor"])
         run.guard.consecutive, run.guard.total = doc["guard"]["consecutive"], doc["guard"]["total"]
         print0(f"resumed from {latest} at step {run.step}", env=env)
+        now = to_dict(cfg)
+        changed = sorted(k for k, v in doc.get("config", {}).items() if k not in _RESUME_FREE and now.get(k) != v)
+        if changed:
+            print0(f"warning: config differs from the checkpoint's in {changed}; continuing with the new values", env=env)
     else:
         # Ranks may have initialised differently; from here on they are one model.
         broadcast_params(env, [p.data for p in model.state_dict().values()])
