@@ -177,27 +177,32 @@ def sample_from_json(obj: Any, where: str, root: str = "") -> PlanningSample:
     )
 
 
-def iter_samples(path: str | os.PathLike, check_images: bool = False) -> Iterator[PlanningSample]:
-    """Read and validate a JSONL dataset line by line. Blank lines are skipped."""
+def iter_jsonl(path: str | os.PathLike) -> Iterator[tuple[str, Any]]:
+    """(where, decoded object) for each non-blank line; `where` is 'FILE:LINE'. Bad JSON raises DataError."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
-    root = str(path.parent)
     with open(path, encoding="utf-8") as f:
         for lineno, line in enumerate(f, 1):
             if not line.strip():
                 continue
             where = f"{path}:{lineno}"
             try:
-                obj = json.loads(line)
+                yield where, json.loads(line)
             except json.JSONDecodeError as e:
                 raise DataError(f"{where}: not valid JSON ({e.msg})") from None
-            s = sample_from_json(obj, where, root)
-            if check_images:
-                for i, p in enumerate(s.image_paths()):
-                    if not p.is_file():
-                        raise _fail(where, f"images[{i}].path", f"image file {p} does not exist")
-            yield s
+
+
+def iter_samples(path: str | os.PathLike, check_images: bool = False) -> Iterator[PlanningSample]:
+    """Read and validate a JSONL dataset line by line. Blank lines are skipped."""
+    root = str(Path(path).parent)
+    for where, obj in iter_jsonl(path):
+        s = sample_from_json(obj, where, root)
+        if check_images:
+            for i, p in enumerate(s.image_paths()):
+                if not p.is_file():
+                    raise _fail(where, f"images[{i}].path", f"image file {p} does not exist")
+        yield s
 
 
 def read_samples(path: str | os.PathLike, check_images: bool = False) -> list[PlanningSample]:

@@ -14,7 +14,8 @@ import os
 import textwrap
 from pathlib import Path
 
-from data.schema import DataError, read_samples
+from data.schema import read_samples
+from rewards.cli import read_predictions
 
 
 def _plt():
@@ -28,26 +29,6 @@ def _plt():
     return plt
 
 
-def read_predictions(path: str | Path) -> dict[str, dict]:
-    """{id: record} from a predictions JSONL; a bad line raises naming the file and line."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such file")
-    out = {}
-    with open(path, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise DataError(f"{path}:{lineno}: not valid JSON ({e.msg})") from None
-            if not isinstance(rec, dict) or not isinstance(rec.get("id"), str):
-                raise DataError(f"{path}:{lineno}: field 'id': missing or not a string")
-            out[rec["id"]] = rec
-    return out
-
-
 def _box(x: float, y: float, yaw: float, length: float, width: float) -> tuple[list[float], list[float]]:
     c, s = math.cos(yaw), math.sin(yaw)
     corners = [(length / 2, width / 2), (length / 2, -width / 2), (-length / 2, -width / 2), (-length / 2, width / 2)]
@@ -56,7 +37,7 @@ def _box(x: float, y: float, yaw: float, length: float, width: float) -> tuple[l
     return xs + xs[:1], ys + ys[:1]
 
 
-def draw_sample(sample, pred: dict | None, path: Path) -> None:
+def draw_sample(sample, pred: str | list | None, path: Path) -> None:
     from PIL import Image
 
     from rewards.parse import parse_output
@@ -80,15 +61,14 @@ def draw_sample(sample, pred: dict | None, path: Path) -> None:
     hist = sample.ego_history + [[0.0, 0.0]]
     ax_bev.plot([-p[1] for p in hist], [p[0] for p in hist], "k.-", label="history")
     ax_bev.plot([0] + [-p[1] for p in sample.future], [0] + [p[0] for p in sample.future], "g.-", label="GT")
-    text = "(no prediction)"
-    if pred is not None:
-        points = pred.get("trajectory")
-        if "text" in pred:
-            parsed = parse_output(pred["text"])
-            points = None if parsed.points is None else parsed.points.tolist()
-            text = pred["text"]
-        if points is not None:
-            ax_bev.plot([0] + [-p[1] for p in points], [0] + [p[0] for p in points], "r.-", label="prediction")
+    text, points = "(no prediction)", None
+    if isinstance(pred, str):  # a model's raw output
+        parsed = parse_output(pred)
+        text, points = pred, None if parsed.points is None else parsed.points.tolist()
+    elif pred is not None:  # a trajectory
+        points = pred
+    if points is not None:
+        ax_bev.plot([0] + [-p[1] for p in points], [0] + [p[0] for p in points], "r.-", label="prediction")
     ex, ey = _box(0.5, 0.0, 0.0, 4.084, 1.85)
     ax_bev.fill([-v for v in ey], ex, color="k", alpha=0.3)
     ax_bev.set_xlim(-25, 25)
@@ -148,7 +128,7 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     samples = read_samples(args.data)
-    preds = read_predictions(args.predictions) if args.predictions else {}
+    preds = dict(read_predictions(args.predictions)) if args.predictions else {}
     for s in samples[: max(args.n, 0)]:
         draw_sample(s, preds.get(s.id), out / f"sample_{s.id}.png")
     print(f"wrote {min(args.n, len(samples))} sample pictures to {out}")

@@ -20,7 +20,7 @@ from typing import Any, Iterable, Mapping, Sequence, Union
 
 import numpy as np
 
-from data.schema import N_FUTURE, PlanningSample, read_samples
+from data.schema import N_FUTURE, PlanningSample, iter_jsonl, read_samples
 
 from .metrics import COLLISION_MODES, PROTOCOLS, planning_metrics
 from .parse import MAX_ABS_COORD, Parsed, parse_output, points_array
@@ -56,29 +56,18 @@ def _check_points(v: Any, where: str) -> list[list[float]]:
 
 def read_predictions(path: str | Path) -> list[tuple[str, Prediction]]:
     """[(id, text or points)] in file order. A malformed line raises ValueError naming file:line and field."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
     out: list[tuple[str, Prediction]] = []
-    with open(path, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            where = f"{path}:{lineno}"
-            try:
-                obj = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{where}: not valid JSON ({e.msg})") from None
-            if not isinstance(obj, dict):
-                raise ValueError(f"{where}: expected a JSON object, got {type(obj).__name__}")
-            if not isinstance(obj.get("id"), str):
-                raise ValueError(f"{where}: field 'id': expected a string, got {obj.get('id')!r}")
-            has_text, has_traj = "text" in obj, "trajectory" in obj
-            if has_text == has_traj:
-                raise ValueError(f"{where}: expected exactly one of 'text' or 'trajectory'")
-            if has_text and not isinstance(obj["text"], str):
-                raise ValueError(f"{where}: field 'text': expected a string, got {type(obj['text']).__name__}")
-            out.append((obj["id"], obj["text"] if has_text else _check_points(obj["trajectory"], where)))
+    for where, obj in iter_jsonl(path):
+        if not isinstance(obj, dict):
+            raise ValueError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+        if not isinstance(obj.get("id"), str):
+            raise ValueError(f"{where}: field 'id': expected a string, got {obj.get('id')!r}")
+        has_text, has_traj = "text" in obj, "trajectory" in obj
+        if has_text == has_traj:
+            raise ValueError(f"{where}: expected exactly one of 'text' or 'trajectory'")
+        if has_text and not isinstance(obj["text"], str):
+            raise ValueError(f"{where}: field 'text': expected a string, got {type(obj['text']).__name__}")
+        out.append((obj["id"], obj["text"] if has_text else _check_points(obj["trajectory"], where)))
     return out
 
 

@@ -30,6 +30,7 @@ from drive_r1.recipes.common import (
 )
 from drive_r1.recipes.grpo import decode_completions
 from grpo_core.dist import DistEnv, init_distributed, shutdown
+from rewards import RewardConfig
 from rewards.cli import markdown_table, score_predictions
 from vlm import VLM, SamplingParams, Tokenizer, load_pretrained
 
@@ -110,7 +111,8 @@ def evaluate(
         t0 = time.perf_counter()
         mode = "real" if variant == "image" else image_mode
         preds = generate_predictions(model, tok, samples, cot, mode, batch_size, max_new_tokens, env, f"eval {variant}")
-        results[variant] = score_predictions(samples, preds, protocol, collision)
+        reward_cfg = RewardConfig(require_think=cot)  # a no-CoT model's format is the trajectory alone
+        results[variant] = score_predictions(samples, preds, protocol, collision, reward_cfg)
         results[variant]["seconds"] = time.perf_counter() - t0
         if out and env.is_main:
             write_predictions(Path(out) / f"predictions_{variant}.jsonl", preds)
