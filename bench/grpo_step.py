@@ -12,6 +12,7 @@ The median over `--steps` measured steps after one warm-up step is reported; the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import statistics
@@ -46,6 +47,34 @@ def reward_fn(prompts, comp, group_size):
     return r, {"mod7": r}
 
 
+def ab_group_alignment(model: VLM, prompts: list[VLMPrompt], cfg: GRPOConfig, env, repeats: int) -> dict:
+    """Train forward/backward of one rollout batch with micro-batches rounded to whole groups (6 rows at
+    micro 8, G 6) vs the raw 8 rows that straddle groups; interleaved, median of `repeats` each."""
+    import time
+
+    import grpo_core.grpo as g
+    from grpo_core.losses import loss_denominator
+    from grpo_core.metrics import Sums
+    from grpo_core.rollout import rollout
+
+    cfg = dataclasses.replace(cfg, beta=0.0)  # the policy pass alone; the reference pass does not change
+    with torch.no_grad():
+        ctx = model.prepare(prompts)
+        batch = rollout(env, model, ctx, prompts, reward_fn, cfg, 0, Sums())
+    denom = loss_denominator(cfg.loss_type, batch.ids.shape[0], int(batch.loss_mask.sum()), cfg.max_new_tokens)
+    aligned = g.rows_per_micro
+    times: dict[str, list[float]] = {"aligned": [], "straddling": []}
+    for _ in range(repeats):
+        for name, fn in (("aligned", aligned), ("straddling", lambda c: c.micro_batch_size)):
+            g.rows_per_micro = fn
+            t0 = time.perf_counter()
+            g.grpo_update(model, ctx, batch, cfg, denom, Sums())
+            times[name].append(time.perf_counter() - t0)
+            model.zero_grad(set_to_none=True)
+    g.rows_per_micro = aligned
+    return {k: statistics.median(v) for k, v in times.items()} | {"runs": times}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3, help="measured steps (after 1 warm-up)")
@@ -58,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=1,
                     help="intra-op threads (1: on the shared 2-core box 2 threads stall, see BENCHMARKS.md)")
+    ap.add_argument("--ab-align", type=int, default=0, metavar="REPEATS",
+                    help="instead: A/B of group-aligned vs group-straddling micro-batches in the train pass")
     args = ap.parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -74,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         max_new_tokens=args.new_tokens, beta=0.04, lr=1e-6, micro_batch_size=args.micro_batch, bf16=args.bf16,
         progress=False, device=args.device,
     )
+    if args.ab_align:
+        print(json.dumps(ab_group_alignment(model, prompts, cfg, env, args.ab_align)))
+        return 0
     hist = grpo_train(model, prompts, reward_fn, cfg, env=env)
     measured = hist[1:]
     result = {k.split("/")[1]: statistics.median(m[k] for m in measured) for k in PHASES}
