@@ -20,16 +20,9 @@ TRAJ_OPEN, TRAJ_CLOSE = "<trajectory>", "</trajectory>"
 IMAGE_PLACEHOLDER = "<image>"  # one per camera in the user message; the chat layer expands it to image tokens
 DECISION_PREFIX = "Meta-action:"
 
-SYSTEM_PROMPT = (
-    "You are a driving planner. Look at the camera images and the ego state, reason inside <think></think>, "
-    "then give the 6 future ego waypoints for the next 3 seconds (0.5 s apart) in the ego frame "
-    "(x forward, y left, metres) inside <trajectory></trajectory>."
-)
-SYSTEM_PROMPT_NO_COT = (
-    "You are a driving planner. Look at the camera images and the ego state, then give the 6 future ego waypoints "
-    "for the next 3 seconds (0.5 s apart) in the ego frame (x forward, y left, metres) inside "
-    "<trajectory></trajectory>."
-)
+# Kept short: every prompt carries it, and on a CPU each prompt token costs as much as a generated one.
+SYSTEM_PROMPT = "You are a driving planner. Reason in <think></think>, then plan in <trajectory></trajectory>."
+SYSTEM_PROMPT_NO_COT = "You are a driving planner. Plan in <trajectory></trajectory>."
 
 
 def format_points(points: Sequence[Sequence[float]]) -> str:
@@ -78,6 +71,5 @@ def format_user_prompt(sample: PlanningSample, with_images: bool = True) -> str:
         f"- Yaw rate: {st['yaw_rate']:.3f} rad/s",
         f"Historical Trajectory (last 2 seconds): {format_points(sample.ego_history)}",
         f"Mission Goal: {sample.command}",
-        "Plan the trajectory for the next 3 seconds.",
     ]
     return "\n".join(lines)

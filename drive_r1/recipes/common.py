@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -17,7 +17,7 @@ import torch
 
 from data.schema import PlanningSample
 from data.text import SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, format_user_prompt
-from drive_r1.config import ConfigError, load_config, to_toml
+from drive_r1.config import ConfigError, load_config
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
 from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE
 
@@ -193,5 +193,4 @@ def rank_zero() -> bool:
 __all__ = [
     "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "plan_prompt",
     "qa_messages", "plan_messages", "stop_token_ids", "save_run_model", "tokenizer_corpus", "parse_recipe_args",
-    "to_toml", "field",
 ]

@@ -11,6 +11,7 @@ Writes OUT/model (checkpoint), OUT/config.toml (resolved config) and OUT/train/m
 
 from __future__ import annotations
 
+import random
 from dataclasses import dataclass, field
 
 from data.schema import read_samples
@@ -46,6 +47,10 @@ class SFTRecipe:
     out: str = ""  # run directory: model/, config.toml, train/metrics.jsonl
     stage: str = "plan"  # qa (stage-1 domain QA) | plan (trajectory targets)
     target: str = "mix"  # for stage plan: none | short | long | mix (per-sample cot_mode)
+    # Fraction of planning examples shown blank images. A VLM pretrained on text has seen prompts without
+    # images; a model trained from scratch has not, and a blank image would then measure its robustness to an
+    # unseen input rather than how much it relies on what it sees. 0 turns it off.
+    image_dropout: float = 0.0
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
     train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10))
@@ -55,6 +60,8 @@ class SFTRecipe:
             raise ValueError(f"stage {self.stage!r} is not one of {list(STAGES)}")
         if self.target not in TARGETS:
             raise ValueError(f"target {self.target!r} is not one of {list(TARGETS)}")
+        if not 0.0 <= self.image_dropout <= 1.0:
+            raise ValueError(f"image_dropout must be in [0, 1], got {self.image_dropout}")
 
 
 def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple[DrivePrompt, list[int]]]:
@@ -75,7 +82,8 @@ def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple[DrivePr
                     "data written by `drive-r1 data fast-slow`"
                 )
             mode = s.cot_mode
-        prompt = plan_prompt(s, tok, model, images, cot=mode != "none")
+        blank = random.Random(f"{recipe.train.seed}:{s.id}").random() < recipe.image_dropout
+        prompt = plan_prompt(s, tok, model, images, cot=mode != "none", image_mode="blank" if blank else "real")
         examples.append((prompt, completion_ids(tok, format_target(s, mode))))
     if not examples:
         raise ConfigError(f"{recipe.data.train}: no training examples for stage {recipe.stage!r}")

@@ -1,0 +1,97 @@
+"""The recipes' command lines: bad input gives one line naming the key / file / line; GRPO under torchrun writes
+the same metrics structure as a single process."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from data.schema import read_samples
+from drive_r1.recipes.common import ModelSection, build_or_load, save_run_model, tokenizer_corpus
+
+REPO = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "drive_r1.cli", *args], cwd=REPO, env=ENV, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def one_line_error(proc, *needles):
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("drive-r1: error:"), proc.stderr
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    d = tmp_path_factory.mktemp("world")
+    proc = cli("data", "synth", "--out", str(d), "--train", "12", "--val", "4", "--seed", "3", "--image-size", "56",
+               "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    samples = read_samples(d / "train.jsonl")
+    model, tok = build_or_load(ModelSection(preset="micro", vocab_size=512), tokenizer_corpus(samples))
+    save_run_model(model, tok, d / "init", "")
+    return d
+
+
+def test_bad_config_key(world, tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('stage = "qa"\n[train]\nstepz = 3\n')
+    one_line_error(cli("train", "sft", "--config", str(cfg)), "bad.toml", "train.stepz")
+
+
+def test_wrong_typed_value(world):
+    one_line_error(cli("train", "sft", "--config", "configs/micro/stage1_qa.toml", "--set", "train.steps=many"),
+                   "train.steps", "integer")
+    one_line_error(cli("train", "sft", "--config", "configs/micro/stage1_qa.toml", "--set", "target=sideways"),
+                   "sideways")
+
+
+def test_missing_model_directory(world, tmp_path):
+    one_line_error(cli("eval", "--model", str(tmp_path / "nope"), "--data", str(world / "val.jsonl")), "nope")
+    one_line_error(cli("train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
+                       "--set", f"model.init={tmp_path / 'nope'}", "--set", f"data.train={world / 'train.jsonl'}"),
+                   "nope")
+
+
+def test_dataset_with_a_bad_line(world, tmp_path):
+    lines = (world / "train.jsonl").read_text().splitlines()
+    bad = json.loads(lines[2])
+    del bad["future"]
+    (tmp_path / "images").symlink_to(world / "images")
+    data = tmp_path / "train.jsonl"
+    data.write_text("\n".join([lines[0], lines[1], json.dumps(bad)] + lines[3:]) + "\n")
+    proc = cli("train", "sft", "--config", "configs/micro/nocot.toml", "--set", f"out={tmp_path / 'o'}",
+               "--set", f"data.train={data}", "--set", f"model.init={world / 'init' / 'model'}")
+    one_line_error(proc, "train.jsonl:3", "future")
+
+
+def _grpo(world, out, nproc):
+    args = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={out}",
+            "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
+            "--set", "train.steps=2", "--set", "train.progress=false", "--set", "train.max_new_tokens=12"]
+    if nproc == 1:
+        cmd = [sys.executable, "-m", "drive_r1.cli", *args]
+    else:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+               "-m", "drive_r1.cli", *args]
+    proc = subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return [json.loads(line) for line in (out / "train" / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_grpo_under_torchrun_same_metrics_structure(world, tmp_path):
+    single = _grpo(world, tmp_path / "one", 1)
+    double = _grpo(world, tmp_path / "two", 2)
+    assert len(single) == len(double) == 2
+    assert [sorted(r) for r in single] == [sorted(r) for r in double]
+    # Both runs saw the same global batch (prompts_per_step rows split over the ranks).
+    assert [r["train/seqs"] for r in single] == [r["train/seqs"] for r in double]
+    assert (tmp_path / "two" / "model" / "model.safetensors").is_file()
