@@ -42,6 +42,9 @@ class PipelineConfig:
     eval_limit: int = 0  # evaluate on the first N val samples (0 = all)
     eval_batch_size: int = 50  # prompts per generation batch in eval
     eval_max_new_tokens: int = 256  # generation budget per val sample
+    fast_slow_limit: int = 0  # score only the first N training scenes for the fast-and-slow split (0 = all)
+    bf16: bool = True  # generate under bfloat16 autocast in fast-slow and eval (AMX CPUs: about 2x faster)
+    parallel: int = 2  # independent single-process steps run side by side, one thread each (1 = one by one)
     viz_samples: int = 4  # sample pictures written by the demo
 
 
@@ -53,32 +56,59 @@ class Pipeline:
             known = sorted(p.name for p in (REPO / "configs").iterdir() if (p / "pipeline.toml").is_file())
             raise SystemExit(f"pipeline: no preset {preset!r} (configs/{preset}/pipeline.toml); known: {known}")
         self.cfg = load_config(PipelineConfig, self.configs / "pipeline.toml")
+        self.parallel = max(1, self.cfg.parallel)
         self.timings_path = runs / "timings.json"
         self.timings = json.loads(self.timings_path.read_text()) if self.timings_path.is_file() else {}
 
     # ---- helpers -----------------------------------------------------------------------------------------------
-    def _run(self, name: str, args: list[str], distributed: bool = True) -> None:
-        launcher = [sys.executable, "-m", "drive_r1.cli"]
+    def _command(self, args: list[str], distributed: bool) -> list[str]:
         if distributed and self.nproc > 1:
-            launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone",
-                        f"--nproc_per_node={self.nproc}", "-m", "drive_r1.cli"]
-        cmd = launcher + args
-        print(f"\n== {name}: {' '.join(shlex.quote(c) for c in ['drive-r1', *args])}", flush=True)
-        t0 = time.perf_counter()
-        rc = subprocess.call(cmd, cwd=REPO)
-        if rc != 0:
-            raise SystemExit(f"pipeline: step '{name}' failed with exit code {rc}")
-        self.timings[name] = round(time.perf_counter() - t0, 1)
-        self.runs.mkdir(parents=True, exist_ok=True)
-        from data.schema import atomic_write_text
+            return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={self.nproc}",
+                    "-m", "drive_r1.cli", *args]
+        return [sys.executable, "-m", "drive_r1.cli", *args]
 
-        atomic_write_text(self.timings_path, json.dumps(self.timings, indent=2) + "\n")
+    def _run(self, name: str, args: list[str], distributed: bool = True) -> None:
+        self._run_parallel([(name, args)], distributed)
 
-    def _train(self, name: str, kind: str, config: str, sets: list[str]) -> None:
+    def _run_parallel(self, jobs: list[tuple[str, list[str]]], distributed: bool = True) -> None:
+        """Run independent steps side by side. Single-process runs on this 2-core class of machine: two
+        one-thread processes do about 1.4x the work of one two-thread process, so pairs of independent
+        trainings share the cores. With NPROC > 1 (torchrun) the steps run one after another."""
+        if self.nproc > 1 or len(jobs) == 1:
+            batches = [[j] for j in jobs]
+        else:
+            batches = [jobs[i : i + self.parallel] for i in range(0, len(jobs), self.parallel)]
+        for batch in batches:
+            env = dict(os.environ)
+            if len(batch) > 1:
+                env["OMP_NUM_THREADS"] = "1"
+            procs = []
+            t0 = time.perf_counter()
+            for name, args in batch:
+                print(f"\n== {name}: {' '.join(shlex.quote(c) for c in ['drive-r1', *args])}", flush=True)
+                procs.append((name, subprocess.Popen(self._command(args, distributed), cwd=REPO, env=env)))
+            for name, proc in procs:
+                rc = proc.wait()
+                if rc != 0:
+                    for _, other in procs:
+                        other.kill()
+                    raise SystemExit(f"pipeline: step '{name}' failed with exit code {rc}")
+                self.timings[name] = round(time.perf_counter() - t0, 1)
+            if len(batch) > 1:
+                self.timings[" + ".join(n for n, _ in batch) + " (side by side)"] = round(time.perf_counter() - t0, 1)
+            self.runs.mkdir(parents=True, exist_ok=True)
+            from data.schema import atomic_write_text
+
+            atomic_write_text(self.timings_path, json.dumps(self.timings, indent=2) + "\n")
+
+    def _train_args(self, name: str, kind: str, config: str, sets: list[str]) -> tuple[str, list[str]]:
         args = ["train", kind, "--config", str(self.configs / config), "--set", f"out={self.runs / name}"]
         for s in sets:
             args += ["--set", s]
-        self._run(name, args)
+        return name, args
+
+    def _train(self, name: str, kind: str, config: str, sets: list[str]) -> None:
+        self._run(*self._train_args(name, kind, config, sets))
 
     @property
     def data_dir(self) -> Path:
@@ -94,18 +124,24 @@ class Pipeline:
                            str(d.val), "--seed", str(d.seed), "--image-size", str(d.image_size)], distributed=False)
 
     def train_sft(self) -> None:
+        """Stage-1 QA -> the no-CoT probe -> fast-and-slow split -> stage-2 runs, all from the probe.
+
+        Every row of the table continues the probe for the same number of steps (stage2.toml), so the rows
+        differ only in their targets: trajectory only (the no-CoT row), fast-and-slow, long only, short only.
+        """
         train = f"data.train={self.data_dir / 'train.jsonl'}"
         self._train("stage1", "sft", "stage1_qa.toml", [train])
-        self._train("nocot", "sft", "nocot.toml", [train, f"model.init={self.model('stage1')}"])
+        self._train("probe", "sft", "nocot.toml", [train, f"model.init={self.model('stage1')}"])
         stage2 = self.runs / "stage2" / "train.jsonl"
-        self._run("fast-slow", ["data", "fast-slow", "--model", str(self.model("nocot")), "--data",
+        self._run("fast-slow", ["data", "fast-slow", "--model", str(self.model("probe")), "--data",
                                 str(self.data_dir / "train.jsonl"), "--out", str(stage2),
-                                "--quantile", str(self.cfg.quantile)])
-        init = f"model.init={self.model('stage1')}"
-        self._train("cot_mix", "sft", "stage2.toml", [f"data.train={stage2}", init, "target=mix"])
-        if self.cfg.baselines:
-            for mode in ("long", "short"):
-                self._train(f"cot_{mode}", "sft", "stage2.toml", [train, init, f"target={mode}"])
+                                "--quantile", str(self.cfg.quantile), "--limit", str(self.cfg.fast_slow_limit)]
+                  + (["--bf16"] if self.cfg.bf16 else []))
+        init = f"model.init={self.model('probe')}"
+        targets = ["none", "mix"] + (["long", "short"] if self.cfg.baselines else [])
+        names = {"none": "nocot", "mix": "cot_mix", "long": "cot_long", "short": "cot_short"}
+        self._run_parallel([self._train_args(names[t], "sft", "stage2.toml", [f"data.train={stage2}", init,
+                                                                              f"target={t}"]) for t in targets])
 
     def train_grpo(self) -> None:
         self._train("grpo", "grpo", "grpo.toml", [f"data.train={self.data_dir / 'train.jsonl'}",
@@ -116,12 +152,15 @@ class Pipeline:
         return [n for n in names if self.model(n).is_dir()]
 
     def eval(self) -> None:
+        jobs = []
         for name in self.models():
-            self._run(f"eval {name}", ["eval", "--model", str(self.model(name)), "--data",
-                                       str(self.data_dir / "val.jsonl"), "--both", "--out",
-                                       str(self.runs / "eval" / name), "--limit", str(self.cfg.eval_limit),
-                                       "--batch-size", str(self.cfg.eval_batch_size),
-                                       "--max-new-tokens", str(self.cfg.eval_max_new_tokens)])
+            jobs.append((f"eval {name}", ["eval", "--model", str(self.model(name)), "--data",
+                                          str(self.data_dir / "val.jsonl"), "--both", "--out",
+                                          str(self.runs / "eval" / name), "--limit", str(self.cfg.eval_limit),
+                                          "--batch-size", str(self.cfg.eval_batch_size),
+                                          "--max-new-tokens", str(self.cfg.eval_max_new_tokens)]
+                         + (["--bf16"] if self.cfg.bf16 else [])))
+        self._run_parallel(jobs)
         from drive_r1.results import results_table
 
         table = results_table(self.runs, self.data_dir / "val.jsonl", self.cfg.eval_limit, self.timings)

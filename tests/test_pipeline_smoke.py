@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-SFT_STAGES = ("stage1", "nocot", "cot_mix", "cot_long", "cot_short")
+SFT_STAGES = ("stage1", "probe", "nocot", "cot_mix", "cot_long", "cot_short")
 MODELS = ("nocot", "cot_long", "cot_short", "cot_mix", "grpo")
 
 
@@ -49,7 +49,7 @@ def test_every_artefact_exists(demo_run):
     assert (runs / "pictures" / "grpo_curves.png").stat().st_size > 1000
     assert len(list((runs / "pictures").glob("sample_*.png"))) == 1
     timings = json.loads((runs / "timings.json").read_text())
-    assert {"data", "stage1", "nocot", "fast-slow", "cot_mix", "grpo", "eval grpo"} <= set(timings)
+    assert {"data", "stage1", "probe", "nocot", "fast-slow", "cot_mix", "grpo", "eval grpo"} <= set(timings)
     assert "demo finished" in out
 
 

@@ -30,6 +30,7 @@ from drive_r1.recipes.common import (
 )
 from drive_r1.recipes.grpo import decode_completions
 from grpo_core.dist import DistEnv, init_distributed, shutdown
+from grpo_core.train_common import autocast
 from rewards import RewardConfig
 from rewards.cli import markdown_table, score_predictions
 from vlm import VLM, SamplingParams, Tokenizer, load_pretrained
@@ -57,8 +58,12 @@ def generate_predictions(
     max_new_tokens: int = 256,
     env: DistEnv | None = None,
     desc: str = "eval",
+    bf16: bool = False,
 ) -> list[dict]:
-    """Greedy completions as [{id, text}] in sample order. Under torchrun each rank generates a shard."""
+    """Greedy completions as [{id, text}] in sample order. Under torchrun each rank generates a shard.
+
+    bf16: run the model under bfloat16 autocast (about 2x faster on CPUs with AMX; greedy choices can differ
+    from fp32 where two tokens are nearly tied)."""
     rank, world = (env.rank, env.world_size) if env is not None else (0, 1)
     mine = list(range(rank, len(samples), world))
     images = ImageStore(image_size_of(model))
@@ -66,7 +71,8 @@ def generate_predictions(
     out: dict[int, str] = {}
     model.eval()
     bar = tqdm(total=len(mine), desc=desc, unit="sample", disable=rank != 0, leave=False)
-    with torch.no_grad():
+    device = model.output_embedding().device
+    with torch.no_grad(), autocast(device, bf16):
         for lo in range(0, len(mine), batch_size):
             idx = mine[lo : lo + batch_size]
             prompts = [plan_prompt(samples[i], tok, model, images, cot, image_mode) for i in idx]
@@ -98,6 +104,7 @@ def evaluate(
     max_new_tokens: int = 256,
     limit: int = 0,
     cot: bool | None = None,
+    bf16: bool = False,
 ) -> dict[str, dict]:
     """{variant: score dict} for variants in {'image', 'no_image'}; predictions and scores written under `out`."""
     samples = read_samples(data, check_images=True)
@@ -110,7 +117,8 @@ def evaluate(
     for variant in variants:
         t0 = time.perf_counter()
         mode = "real" if variant == "image" else image_mode
-        preds = generate_predictions(model, tok, samples, cot, mode, batch_size, max_new_tokens, env, f"eval {variant}")
+        preds = generate_predictions(model, tok, samples, cot, mode, batch_size, max_new_tokens, env, f"eval {variant}",
+                                     bf16)
         reward_cfg = RewardConfig(require_think=cot)  # a no-CoT model's format is the trajectory alone
         results[variant] = score_predictions(samples, preds, protocol, collision, reward_cfg)
         results[variant]["seconds"] = time.perf_counter() - t0
@@ -152,13 +160,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--max-new-tokens", type=int, default=256)
     ap.add_argument("--limit", type=int, default=0, help="evaluate only the first N samples")
+    ap.add_argument("--bf16", action="store_true", help="generate under bfloat16 autocast")
     ap.add_argument("--json", action="store_true", help="print the scores as one JSON object on the last line")
     args = ap.parse_args(argv)
     if not Path(args.model).is_dir():
         raise FileNotFoundError(f"{args.model}: no such model directory")
     variants = ["image", "no_image"] if args.both else (["no_image"] if args.no_image else ["image"])
     results = evaluate(args.model, args.data, args.out, variants, args.protocol, args.collision, args.image_mode,
-                       args.batch_size, args.max_new_tokens, args.limit)
+                       args.batch_size, args.max_new_tokens, args.limit, bf16=args.bf16)
     for v in variants:
         r = results[v]
         print(f"\n{v} ({r['n']} samples, {r['parse_failures']} parse failures, {args.protocol}):")

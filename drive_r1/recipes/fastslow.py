@@ -60,14 +60,18 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--quantile", type=float, default=0.5,
                     help="scenes whose no-CoT error is above this quantile get long CoT (default 0.5)")
     ap.add_argument("--batch-size", type=int, default=48)
+    ap.add_argument("--limit", type=int, default=0, help="use only the first N training samples (0 = all)")
+    ap.add_argument("--bf16", action="store_true", help="generate under bfloat16 autocast")
     args = ap.parse_args(argv)
     if not Path(args.model).is_dir():
         raise FileNotFoundError(f"{args.model}: no such model directory")
     samples = read_samples(args.data, check_images=True)
+    if args.limit:
+        samples = samples[: args.limit]
     env = init_distributed("auto")
     model, tok = load_pretrained(args.model, device=env.device)
     preds = generate_predictions(model, tok, samples, cot=False, batch_size=args.batch_size, max_new_tokens=96,
-                                 env=env, desc="difficulty")
+                                 env=env, desc="difficulty", bf16=args.bf16)
     errors = scene_errors(samples, [p["text"] for p in preds])
     modes, threshold = assign_modes(errors, args.quantile)
     if env.is_main:

@@ -111,6 +111,7 @@ def main(argv: list[str]) -> int:
     recipe = parse_recipe_args("drive-r1 train sft", __doc__.split("\n\n")[0], SFTRecipe, argv)
     history = run(recipe)
     if rank_zero() and history:
-        print(f"sft {recipe.stage}/{recipe.target}: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> "
+        what = "qa" if recipe.stage == "qa" else f"plan/{recipe.target}"
+        print(f"sft {what}: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> "
               f"{history[-1]['train/loss']:.3f}; model in {recipe.out}/model")
     return 0
