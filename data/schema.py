@@ -84,12 +84,23 @@ def _num(v: Any, where: str, name: str) -> float:
     return float(v)
 
 
+def _is_vector(p: Any, dim: int) -> bool:
+    """A list of `dim` finite numbers (bools excluded). The fast path: most records are valid, and a reader of
+    6,019 samples x 20 agents checks 800k points."""
+    return (
+        type(p) is list and len(p) == dim and all((type(c) is float or type(c) is int) and math.isfinite(c) for c in p)
+    )
+
+
 def _points(v: Any, n: int, dim: int, where: str, name: str) -> list[list[float]]:
     if not isinstance(v, list) or len(v) != n:
         got = len(v) if isinstance(v, list) else type(v).__name__
         raise _fail(where, name, f"expected {n} points, got {got}")
     out = []
     for i, p in enumerate(v):
+        if _is_vector(p, dim):
+            out.append([float(c) for c in p])
+            continue
         if not isinstance(p, list) or len(p) != dim:
             raise _fail(where, f"{name}[{i}]", f"expected {dim} numbers, got {p!r}")
         out.append([_num(c, where, f"{name}[{i}]") for c in p])
@@ -149,7 +160,10 @@ def sample_from_json(obj: Any, where: str, root: str = "") -> PlanningSample:
         fut = _require(a, "future", where, w)
         if not isinstance(fut, list) or len(fut) != N_FUTURE:
             raise _fail(where, f"{w}.future", f"expected {N_FUTURE} entries")
-        fut_ok = [None if p is None else _points([p], 1, 3, where, f"{w}.future")[0] for p in fut]
+        fut_ok = [
+            None if p is None else [float(c) for c in p] if _is_vector(p, 3) else _points([p], 1, 3, where, f"{w}.future")[0]
+            for p in fut
+        ]
         agents.append(
             Agent(
                 id=str(_require(a, "id", where, w)),
