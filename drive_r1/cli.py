@@ -19,6 +19,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("train", "sft"): ("drive_r1.recipes.sft", "main", "supervised fine-tuning from a TOML config"),
     ("train", "grpo"): ("drive_r1.recipes.grpo", "main", "GRPO from a TOML config"),
     ("eval",): ("drive_r1.recipes.evaluate", "main", "generate on val and score, with and without images"),
+    ("eval-qa",): ("drive_r1.recipes.qa_probe", "main", "stage-1 QA answer NLL with and without the images"),
     ("viz",): ("drive_r1.viz", "main", "draw predictions and training curves as PNGs"),
 }
 

@@ -160,6 +160,10 @@ class Pipeline:
                                           "--batch-size", str(self.cfg.eval_batch_size),
                                           "--max-new-tokens", str(self.cfg.eval_max_new_tokens)]
                          + (["--bf16"] if self.cfg.bf16 else [])))
+        if self.model("stage1").is_dir():
+            jobs.append(("eval-qa stage1", ["eval-qa", "--model", str(self.model("stage1")), "--data",
+                                            str(self.data_dir / "val.jsonl"), "--out",
+                                            str(self.runs / "eval" / "stage1_qa.json")]))
         self._run_parallel(jobs)
         from drive_r1.results import results_table
 

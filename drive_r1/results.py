@@ -56,6 +56,11 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
         scores = json.loads(path.read_text())
         other = scores.get("no_image") if variant == "image" else None
         lines.append(_row(name, scores[variant], other))
+    qa = runs / "eval" / "stage1_qa.json"
+    if qa.is_file():
+        q = json.loads(qa.read_text())
+        lines += ["", f"Stage-1 model, val domain QA ({q['n_pairs']} pairs): answer NLL {q['nll_image']:.3f} nats/token "
+                      f"with the images, {q['nll_blank']:.3f} with blank images."]
     if timings:
         lines += ["", "| step | wall time (s) |", "|---|---|"] + [f"| {k} | {v:.0f} |" for k, v in timings.items()]
     return "\n".join(lines)

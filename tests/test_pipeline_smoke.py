@@ -44,6 +44,8 @@ def test_every_artefact_exists(demo_run):
             assert (runs / "eval" / name / f"predictions_{v}.jsonl").is_file()
         scores = json.loads((runs / "eval" / name / "scores.json").read_text())
         assert set(scores) == {"image", "no_image", "gap"} and scores["image"]["n"] == 8
+    qa = json.loads((runs / "eval" / "stage1_qa.json").read_text())
+    assert qa["n_pairs"] > 0 and math.isfinite(qa["nll_image"]) and math.isfinite(qa["nll_blank"])
     results = (runs / "results.md").read_text()
     assert "constant velocity" in results and "fast-and-slow + GRPO" in results
     assert (runs / "pictures" / "grpo_curves.png").stat().st_size > 1000
