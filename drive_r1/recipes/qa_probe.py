@@ -13,7 +13,14 @@ from pathlib import Path
 import torch
 
 from data.schema import read_samples
-from drive_r1.recipes.common import DrivePrompt, ImageStore, completion_ids, image_size_of, qa_messages, write_json
+from drive_r1.recipes.common import (
+    DrivePrompt,
+    ImageStore,
+    completion_ids,
+    image_size_of,
+    qa_messages,
+    write_json,
+)
 from grpo_core.rollout import policy_logprobs
 from grpo_core.sft import pad_completions
 from vlm import encode_prompt, load_pretrained
