@@ -34,13 +34,13 @@ class Tokenizer:
     # ---- construction ----------------------------------------------------------------------------------------
     @classmethod
     def train_bpe(cls, texts: Iterable[str], vocab_size: int) -> Tokenizer:
-        """Byte-level BPE (GPT-2/Qwen2 style: every byte is a base symbol, so any text encodes; digits split)."""
+        """Byte-level BPE (GPT-2/Qwen2 style: every byte is a base symbol, so any text encodes)."""
         tok = HFTokenizer(models.BPE())
-        # Digits are split one by one, as Qwen2's pre-tokenizer does: every number is spelled in the same ten
-        # tokens, which is what lets a small model learn to read and write coordinates.
-        tok.pre_tokenizer = pre_tokenizers.Sequence(
-            [pre_tokenizers.Digits(individual_digits=True), pre_tokenizers.ByteLevel(add_prefix_space=False)]
-        )
+        # Digits are NOT split one by one (Qwen2's released tokenizer does split them; load its tokenizer.json for
+        # real checkpoints). For micro models trained from scratch on a CPU budget, BPE's multi-digit tokens made
+        # shorter sequences and learned faster: a no-CoT planner after 200 steps had L2 avg 1.27 m with BPE
+        # numbers against 1.55 m with split digits, on the same 100 val samples.
+        tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
         tok.decoder = decoders.ByteLevel()
         alphabet = pre_tokenizers.ByteLevel.alphabet()
         if vocab_size < len(alphabet) + len(SPECIAL_TOKENS):
