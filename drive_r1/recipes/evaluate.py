@@ -25,6 +25,7 @@ from drive_r1.recipes.common import (
     ImageStore,
     image_size_of,
     plan_prompt,
+    rank_zero,
     stop_token_ids,
     write_json,
 )
@@ -168,6 +169,8 @@ def main(argv: list[str]) -> int:
     variants = ["image", "no_image"] if args.both else (["no_image"] if args.no_image else ["image"])
     results = evaluate(args.model, args.data, args.out, variants, args.protocol, args.collision, args.image_mode,
                        args.batch_size, args.max_new_tokens, args.limit, bf16=args.bf16)
+    if not rank_zero():
+        return 0
     for v in variants:
         r = results[v]
         print(f"\n{v} ({r['n']} samples, {r['parse_failures']} parse failures, {args.protocol}):")
