@@ -95,3 +95,22 @@ def test_grpo_under_torchrun_same_metrics_structure(world, tmp_path):
     # Both runs saw the same global batch (prompts_per_step rows split over the ranks).
     assert [r["train/seqs"] for r in single] == [r["train/seqs"] for r in double]
     assert (tmp_path / "two" / "model" / "model.safetensors").is_file()
+
+
+def test_eval_under_torchrun_equals_single_process(world, tmp_path):
+    """Each rank generates a shard; the gathered predictions are the single-process ones, in sample order."""
+    args = ["eval", "--model", str(world / "init" / "model"), "--data", str(world / "val.jsonl"),
+            "--max-new-tokens", "12", "--json"]
+    one = cli(*args, "--out", str(tmp_path / "one"))
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                          "-m", "drive_r1.cli", *args, "--out", str(tmp_path / "two")],
+                         cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-2000:]
+    a = (tmp_path / "one" / "predictions_image.jsonl").read_text().splitlines()
+    b = (tmp_path / "two" / "predictions_image.jsonl").read_text().splitlines()
+    assert len(a) == 4 and a == b
+    scores = [json.loads(p.stdout.strip().splitlines()[-1])["image"] for p in (one, two)]
+    for s in scores:
+        s.pop("seconds")  # wall time, the one field that may differ
+    assert scores[0] == scores[1]

@@ -30,7 +30,7 @@ from drive_r1.recipes.common import (
     write_json,
 )
 from drive_r1.recipes.grpo import decode_completions
-from grpo_core.dist import DistEnv, init_distributed, shutdown
+from grpo_core.dist import DistEnv, barrier, init_distributed, shutdown
 from grpo_core.train_common import autocast
 from rewards import RewardConfig
 from rewards.cli import markdown_table, score_predictions
@@ -129,6 +129,7 @@ def evaluate(
         results["gap"] = grounding_gap(results["image"], results["no_image"])
     if out and env.is_main:
         write_json(Path(out) / "scores.json", results)
+    barrier(env, "eval end")  # no rank tears the process group down while another still uses it
     shutdown()
     return results
 

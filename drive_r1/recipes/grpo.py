@@ -32,7 +32,7 @@ from drive_r1.recipes.common import (
     stop_token_ids,
 )
 from grpo_core.config import GRPOConfig
-from grpo_core.dist import init_distributed, shutdown
+from grpo_core.dist import barrier, init_distributed, shutdown
 from grpo_core.grpo import grpo_train
 from grpo_core.policy import Completions
 from rewards import RewardConfig, compute_rewards
@@ -85,6 +85,7 @@ def run(recipe: GRPORecipe) -> list[dict]:
     history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards), recipe.train, env)
     if rank_zero():
         save_run_model(model, tok, recipe.out, to_toml(recipe))
+    barrier(env, "save")  # the other ranks wait for rank 0's save before the process group goes
     shutdown()
     return history
 

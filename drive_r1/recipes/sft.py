@@ -34,7 +34,7 @@ from drive_r1.recipes.common import (
     tokenizer_corpus,
 )
 from grpo_core.config import SFTConfig
-from grpo_core.dist import init_distributed, shutdown
+from grpo_core.dist import barrier, init_distributed, shutdown
 from grpo_core.sft import sft_train
 from vlm import encode_prompt
 
@@ -103,6 +103,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
     history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
     if rank_zero():
         save_run_model(model, tok, recipe.out, to_toml(recipe))
+    barrier(env, "save")  # the other ranks wait for rank 0's save before the process group goes
     shutdown()
     return history
 
