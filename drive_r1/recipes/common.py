@@ -147,6 +147,16 @@ def image_size_of(model: VLM) -> int:
     return model.cfg.vision.image_size if model.cfg.vision is not None else 0
 
 
+def finish_run(env, model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: str) -> None:
+    """Rank 0 saves the run's model and config; every rank waits for it, then the process group goes."""
+    from grpo_core.dist import barrier, shutdown
+
+    if env.is_main:
+        save_run_model(model, tok, out, resolved_toml)
+    barrier(env, "save")
+    shutdown()
+
+
 def save_run_model(model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: str) -> Path:
     """model/ (checkpoint) and config.toml (the resolved recipe config) under the run directory `out`."""
     out = Path(out)
@@ -191,6 +201,7 @@ def rank_zero() -> bool:
 
 
 __all__ = [
-    "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "plan_prompt",
+    "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "finish_run",
+    "plan_prompt",
     "qa_messages", "plan_messages", "stop_token_ids", "save_run_model", "tokenizer_corpus", "parse_recipe_args",
 ]

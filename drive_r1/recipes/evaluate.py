@@ -19,7 +19,7 @@ import tomllib
 import torch
 from tqdm import tqdm
 
-from data.schema import PlanningSample, atomic_write_text, read_samples
+from data.schema import PlanningSample, read_samples, write_jsonl
 from drive_r1.recipes.common import (
     IMAGE_MODES,
     ImageStore,
@@ -89,10 +89,6 @@ def generate_predictions(
     return [{"id": samples[i].id, "text": out[i]} for i in range(len(samples))]
 
 
-def write_predictions(path: str | Path, preds: Sequence[dict]) -> None:
-    atomic_write_text(path, "".join(json.dumps(p, ensure_ascii=False) + "\n" for p in preds))
-
-
 def evaluate(
     model_dir: str,
     data: str,
@@ -124,7 +120,7 @@ def evaluate(
         results[variant] = score_predictions(samples, preds, protocol, collision, reward_cfg)
         results[variant]["seconds"] = time.perf_counter() - t0
         if out and env.is_main:
-            write_predictions(Path(out) / f"predictions_{variant}.jsonl", preds)
+            write_jsonl(Path(out) / f"predictions_{variant}.jsonl", preds)
     if len(results) == 2:
         results["gap"] = grounding_gap(results["image"], results["no_image"])
     if out and env.is_main:

@@ -23,16 +23,16 @@ from drive_r1.recipes.common import (
     ImageStore,
     ModelSection,
     build_or_load,
+    finish_run,
     image_size_of,
     parse_recipe_args,
     plan_prompt,
     rank_zero,
     require,
-    save_run_model,
     stop_token_ids,
 )
 from grpo_core.config import GRPOConfig
-from grpo_core.dist import barrier, init_distributed, shutdown
+from grpo_core.dist import init_distributed
 from grpo_core.grpo import grpo_train
 from grpo_core.policy import Completions
 from rewards import RewardConfig, compute_rewards
@@ -83,10 +83,7 @@ def run(recipe: GRPORecipe) -> list[dict]:
     prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
     history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards), recipe.train, env)
-    if rank_zero():
-        save_run_model(model, tok, recipe.out, to_toml(recipe))
-    barrier(env, "save")  # the other ranks wait for rank 0's save before the process group goes
-    shutdown()
+    finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
 

@@ -24,17 +24,17 @@ from drive_r1.recipes.common import (
     ModelSection,
     build_or_load,
     completion_ids,
+    finish_run,
     image_size_of,
     parse_recipe_args,
     plan_prompt,
     qa_messages,
     rank_zero,
     require,
-    save_run_model,
     tokenizer_corpus,
 )
 from grpo_core.config import SFTConfig
-from grpo_core.dist import barrier, init_distributed, shutdown
+from grpo_core.dist import init_distributed
 from grpo_core.sft import sft_train
 from vlm import encode_prompt
 
@@ -101,10 +101,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
     examples = build_examples(recipe, samples, tok, model)
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
     history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
-    if rank_zero():
-        save_run_model(model, tok, recipe.out, to_toml(recipe))
-    barrier(env, "save")  # the other ranks wait for rank 0's save before the process group goes
-    shutdown()
+    finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
 
