@@ -50,7 +50,7 @@ eval: setup
 	$(PIPE) eval
 
 demo: setup
-	$(PIPE) demo
+	$(PIPE) demo --fresh
 
 clean:
 	rm -rf runs .pytest_cache

@@ -56,8 +56,12 @@ def format_target(sample: PlanningSample, mode: str) -> str:
 
 
 def format_user_prompt(sample: PlanningSample, with_images: bool = True) -> str:
-    """The user message: one image placeholder per camera, the ego status, the history and the command.
+    """The user message: one image placeholder per camera, the ego status, the command and the history.
 
+    The history is listed newest first and ends the message, so its k-th point sits a fixed number of tokens
+    before the k-th future waypoint the model writes (every point is the same run of tokens). Under constant
+    velocity the k-th future point mirrors the k-th past one, and a small model learns that fixed-offset copy
+    early instead of searching the prompt for it; what it must then learn is where the scene departs from it.
     With `with_images=False` the placeholders are left out: the no-image ablation sees only the text.
     """
     st = sample.ego_status
@@ -69,7 +73,7 @@ def format_user_prompt(sample: PlanningSample, with_images: bool = True) -> str:
         f"- Velocity: {st['speed']:.2f} m/s",
         f"- Acceleration: {st['accel']:.2f} m/s^2",
         f"- Yaw rate: {st['yaw_rate']:.3f} rad/s",
-        f"Historical Trajectory (last 2 seconds): {format_points(sample.ego_history)}",
         f"Mission Goal: {sample.command}",
+        f"Historical Trajectory (last 2 seconds, newest first): {format_points(sample.ego_history[::-1])}",
     ]
     return "\n".join(lines)

@@ -4,6 +4,7 @@
     python -m drive_r1.pipeline STEP [--preset tiny] [--runs runs/tiny] [--nproc N]
 
 STEP is one of data, train-sft, train-grpo, eval, demo (all of them, then the results table and pictures).
+Training steps resume from the checkpoints they find under RUNS; `--fresh` deletes RUNS first (`make demo` does).
 Every training and eval step is a `drive-r1` command run as a subprocess (under `torchrun --nproc_per_node N`
 when N > 1) with the preset's TOML config from `configs/PRESET/`, so each step can also be run by hand: the
 command lines are printed. Wall times per step go to RUNS/timings.json.
@@ -15,6 +16,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -192,8 +194,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", help="run directory (default runs/PRESET)")
     ap.add_argument("--nproc", type=int, default=int(os.environ.get("NPROC", "1")),
                     help="processes per step (torchrun) for training and eval (default 1)")
+    ap.add_argument("--fresh", action="store_true",
+                    help="delete the run directory first; otherwise each training step resumes from the checkpoint "
+                         "it finds there, so a finished step is not redone even if its config changed")
     args = ap.parse_args(argv)
-    p = Pipeline(args.preset, Path(args.runs or f"runs/{args.preset}"), args.nproc)
+    runs = Path(args.runs or f"runs/{args.preset}")
+    if args.fresh and runs.exists():
+        if not (runs / "timings.json").is_file() and any(runs.iterdir()):
+            raise SystemExit(f"pipeline: --fresh refuses to delete {runs}: it holds files but no timings.json, so it "
+                             "does not look like a pipeline run directory")
+        print(f"pipeline: --fresh: deleting {runs}", flush=True)
+        shutil.rmtree(runs)
+    p = Pipeline(args.preset, runs, args.nproc)
     t0 = time.perf_counter()
     if args.step in ("data", "demo"):
         p.data()

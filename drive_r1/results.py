@@ -59,8 +59,11 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
     qa = runs / "eval" / "stage1_qa.json"
     if qa.is_file():
         q = json.loads(qa.read_text())
-        lines += ["", f"Stage-1 model, val domain QA ({q['n_pairs']} pairs): answer NLL {q['nll_image']:.3f} nats/token "
-                      f"with the images, {q['nll_blank']:.3f} with blank images."]
+        lines += ["", f"Stage-1 model, val domain QA ({q['n_pairs']} pairs): exact answers "
+                      f"{100 * q['accuracy_image']:.1f}% with the images, {100 * q['accuracy_blank']:.1f}% with blank "
+                      f"images; answer NLL {q['nll_image']:.3f} vs {q['nll_blank']:.3f} nats/token.", "",
+                  "| QA domain | exact, images | exact, blank |", "|---|---|---|"]
+        lines += [f"| {d} | {100 * r['image']:.1f}% | {100 * r['blank']:.1f}% |" for d, r in q["by_domain"].items()]
     if timings:
         lines += ["", "| step | wall time (s) |", "|---|---|"] + [f"| {k} | {v:.0f} |" for k, v in timings.items()]
     return "\n".join(lines)

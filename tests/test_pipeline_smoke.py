@@ -46,6 +46,8 @@ def test_every_artefact_exists(demo_run):
         assert set(scores) == {"image", "no_image", "gap"} and scores["image"]["n"] == 8
     qa = json.loads((runs / "eval" / "stage1_qa.json").read_text())
     assert qa["n_pairs"] > 0 and math.isfinite(qa["nll_image"]) and math.isfinite(qa["nll_blank"])
+    assert 0.0 <= qa["accuracy_image"] <= 1.0 and set(qa["by_domain"]) <= {
+        "element recognition", "traffic knowledge", "traffic graph", "target attributes", "ego decision"}
     results = (runs / "results.md").read_text()
     assert "constant velocity" in results and "fast-and-slow + GRPO" in results
     assert (runs / "pictures" / "grpo_curves.png").stat().st_size > 1000
@@ -70,3 +72,22 @@ def test_grpo_metrics_finite(demo_run):
         for k in ("reward/total_mean", "train/loss", "train/kl", "train/grad_norm", "completion/length_mean"):
             assert math.isfinite(r[k]), (k, r[k])
     assert all(r["completion/length_mean"] > 0 for r in rows)
+
+
+def test_fresh_deletes_only_a_pipeline_run_directory(tmp_path, capsys):
+    from drive_r1.pipeline import main
+
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    with pytest.raises(SystemExit) as e:
+        main(["data", "--preset", "micro", "--runs", str(foreign), "--fresh"])
+    assert "refuses to delete" in str(e.value) and (foreign / "notes.txt").read_text() == "keep me"
+
+    runs = tmp_path / "run"
+    main(["data", "--preset", "micro", "--runs", str(runs)])
+    stale = runs / "stage1" / "stale.txt"
+    stale.parent.mkdir()
+    stale.write_text("old")
+    main(["data", "--preset", "micro", "--runs", str(runs), "--fresh"])
+    assert not stale.exists() and (runs / "data" / "train.jsonl").is_file() and (runs / "timings.json").is_file()

@@ -277,3 +277,93 @@ class VLM(nn.Module):
         self.language_model.model.gradient_checkpointing = enabled
         if self.vision_model is not None:
             self.vision_model.encoder.gradient_checkpointing = enabled
+
+
+_NUMBER_TOKEN = __import__("re").compile(r"^ ?-?(\d{1,3})$")
+
+
+def number_token_values(tok) -> dict[int, int]:
+    """Token id -> integer value for tokens that are a number and nothing else (' 7', '15', '-0', '90')."""
+    out = {}
+    for i in range(tok.vocab_size):
+        m = _NUMBER_TOKEN.match(tok.decode([i]))
+        if m:
+            out[i] = int(m.group(1))
+    return out
+
+
+def value_code(values: torch.Tensor, dim: int) -> torch.Tensor:
+    """[N] integer values -> [N, dim] unit-RMS sinusoidal codes whose dot products fall off with |v - w|.
+
+    Periods run geometrically from 4 to 1000, so neighbouring values (a fraction token '37' next to '38', or an
+    integer part 11 next to 12) start close and distant ones near-orthogonal."""
+    half = dim // 2
+    periods = torch.logspace(torch.log10(torch.tensor(4.0)), 3.0, half)
+    ang = 2 * torch.pi * values.double()[:, None] / periods[None, :]
+    code = torch.zeros(values.shape[0], dim, dtype=torch.float64)
+    code[:, 0:2 * half:2], code[:, 1:2 * half:2] = torch.sin(ang), torch.cos(ang)
+    return (code * (2.0 ** 0.5)).float()  # each sin/cos pair has mean square 1/2 per entry
+
+
+@torch.no_grad()
+def init_number_embeddings(model: VLM, tok, mix: float = 0.8, std: float = 0.02,
+                           generator: torch.Generator | None = None) -> int:
+    """Give a fresh model's number tokens embeddings (and untied output rows) that encode their value.
+
+    A from-scratch micro model otherwise learns that '38' lies between '37' and '39' only from data, which is
+    most of what it spends its first minutes on when it writes waypoints. Row = std * (mix * code(value) +
+    (1 - mix) * noise), so the rows keep the scale of `init_weights` and tokens of equal value but different
+    surface (' 7', '7') stay distinguishable. Pretrained checkpoints never come through here. Returns the count."""
+    vals = number_token_values(tok)
+    if not vals:
+        return 0
+    ids = torch.tensor(sorted(vals))
+    code = value_code(torch.tensor([vals[i] for i in ids.tolist()]), model.cfg.lm.hidden_size)
+    lm = model.language_model
+    heads = [lm.model.embed_tokens.weight]
+    if not model.cfg.lm.tie_word_embeddings:
+        heads.append(lm.lm_head.weight)
+    for w in heads:
+        noise = torch.randn(code.shape, generator=generator)
+        w[ids] = (std * (mix * code + (1 - mix) * noise)).to(w.dtype)
+    return len(ids)
+
+
+def number_soft_targets(tok, sigma: float, radius: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
+    """SFT soft targets over number tokens: (ids [V, K] long, weights [V, K] float32), rows summing to 1.
+
+    Token t of value v (same surface prefix, e.g. ' ') gets weight exp(-(w - v)^2 / 2 sigma^2) on each token of
+    value w, |w - v| <= radius, normalised. Where two tokens share a value below 10 ('5' and '05', an integer part
+    and a fraction), the one of t's kind (zero-padded or not) takes it. Other tokens keep their one-hot (K columns
+    padded with the token itself at weight 0). Writing 3.62 for 3.64 then costs little and 3.12 a lot: the
+    ordinal structure of the digits, which a from-scratch model otherwise has to discover sample by sample."""
+    if sigma <= 0:
+        raise ValueError(f"number smoothing sigma must be > 0, got {sigma}")
+    vals = number_token_values(tok)
+    by_key: dict[tuple[str, int, bool], int] = {}  # (prefix, value, zero-padded) -> token id
+    meta: dict[int, tuple[str, int, bool]] = {}
+    for i, v in vals.items():
+        text = tok.decode([i])
+        digits = text.lstrip(" -")
+        key = (text[: len(text) - len(digits)], v, len(digits) > 1 and digits[0] == "0")
+        by_key.setdefault(key, i)
+        meta[i] = key
+    k = 2 * radius + 1
+    ids = torch.arange(tok.vocab_size)[:, None].repeat(1, k)
+    w = torch.zeros(tok.vocab_size, k)
+    w[:, 0] = 1.0
+    for i, (prefix, v, padded) in meta.items():
+        row_ids, row_w = [], []
+        for dv in range(-radius, radius + 1):
+            u = v + dv
+            j = by_key.get((prefix, u, padded if u < 10 else False))
+            if j is None and u >= 10:
+                j = by_key.get((prefix, u, True))
+            if j is not None:
+                row_ids.append(j)
+                row_w.append(float(torch.exp(torch.tensor(-(dv**2) / (2 * sigma**2)))))
+        tot = sum(row_w)
+        ids[i, : len(row_ids)] = torch.tensor(row_ids)
+        w[i] = 0.0
+        w[i, : len(row_w)] = torch.tensor(row_w) / tot
+    return ids, w

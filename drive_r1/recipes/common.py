@@ -18,10 +18,11 @@ import torch
 from data.schema import PlanningSample
 from data.text import SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, format_user_prompt
 from drive_r1.config import ConfigError, load_config
+from vlm.model import init_number_embeddings
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
 from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE
 
-SYSTEM_PROMPT_QA = "You are a driving assistant. Answer the question about the camera images briefly."
+SYSTEM_PROMPT_QA = "You are a driving assistant. Answer each numbered question about the camera images briefly."
 IMAGE_MODES = ("real", "blank", "drop")
 
 
@@ -34,6 +35,7 @@ class ModelSection:
     image_size: int = 0  # ViT input size of a fresh model; 0 = the preset's
     freeze_vision: bool = False  # keep the vision encoder (and its projector) fixed during training
     init_seed: int = 0  # seed of a fresh model's random weights
+    number_init: bool = False  # a fresh model's number tokens start with value-encoding embeddings (vlm.model)
 
 
 @dataclass
@@ -81,9 +83,27 @@ def plan_messages(sample: PlanningSample, cot: bool, with_images: bool) -> list[
     ]
 
 
-def qa_messages(sample: PlanningSample, question: str) -> list[dict]:
+def qa_messages(sample: PlanningSample) -> list[dict]:
+    """All of a sample's domain questions in one user turn, numbered: the images are encoded once for all of them
+    (a stage-1 step then teaches about 4x the answers of one-question prompts at the same cost)."""
     cams = "\n".join(f"{im['camera']}: <image>" for im in sample.images)
-    return [{"role": "system", "content": SYSTEM_PROMPT_QA}, {"role": "user", "content": f"{cams}\n{question}"}]
+    questions = "\n".join(f"{i}. {qa['q']}" for i, qa in enumerate(sample.qa, 1))
+    return [{"role": "system", "content": SYSTEM_PROMPT_QA}, {"role": "user", "content": f"{cams}\n{questions}"}]
+
+
+def qa_answer_text(sample: PlanningSample) -> str:
+    """The assistant turn for `qa_messages`: one numbered answer per line, in question order."""
+    return "\n".join(f"{i}. {qa['a']}" for i, qa in enumerate(sample.qa, 1))
+
+
+def split_qa_answers(text: str, n: int) -> list[str | None]:
+    """The numbered answers of a generated QA turn: n entries, None where line 'k. ...' is missing."""
+    out: list[str | None] = [None] * n
+    for line in text.splitlines():
+        head, sep, rest = line.partition(". ")
+        if sep and head.strip().isdigit() and 1 <= int(head) <= n and out[int(head) - 1] is None:
+            out[int(head) - 1] = rest.strip()
+    return out
 
 
 def plan_prompt(
@@ -111,7 +131,10 @@ def fresh_model(section: ModelSection, tok: Tokenizer) -> VLM:
     cfg.pad_token_id = tok.pad_id
     cfg.stop_token_ids = stop_token_ids(tok)
     gen = torch.Generator().manual_seed(section.init_seed)
-    return VLM(cfg).init_weights(generator=gen)
+    model = VLM(cfg).init_weights(generator=gen)
+    if section.number_init:
+        init_number_embeddings(model, tok, generator=gen)
+    return model
 
 
 def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VLM, Tokenizer]:
@@ -139,7 +162,7 @@ def tokenizer_corpus(samples: Sequence[PlanningSample]) -> list[str]:
         texts.append(format_user_prompt(s))
         texts.append(format_target(s, "none"))
         texts += list(s.cot.values())
-        texts += [q["q"] + "\n" + q["a"] for q in s.qa]
+        texts += [qa_messages(s)[1]["content"], qa_answer_text(s)]
     return texts
 
 
@@ -203,5 +226,5 @@ def rank_zero() -> bool:
 __all__ = [
     "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "finish_run",
     "plan_prompt",
-    "qa_messages", "plan_messages", "stop_token_ids", "save_run_model", "tokenizer_corpus", "parse_recipe_args",
+    "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids", "save_run_model", "tokenizer_corpus", "parse_recipe_args",
 ]

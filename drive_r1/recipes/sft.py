@@ -2,6 +2,7 @@
 
 Stages (the `stage` key):
   qa    stage-1: the domain QA of every sample (answerable only from the images), so the model learns to look;
+        one example per sample: its questions numbered in one turn, the answers numbered in the reply;
   plan  planning targets: `target = none` (trajectory only: the no-CoT model), `short`, `long`, or `mix`
         (each sample's `cot_mode`, written by `drive-r1 data fast-slow`: the fast-and-slow stage-2 data).
 
@@ -13,6 +14,8 @@ from __future__ import annotations
 
 import random
 from dataclasses import dataclass, field
+
+import torch
 
 from data.schema import read_samples
 from data.text import format_target
@@ -28,6 +31,7 @@ from drive_r1.recipes.common import (
     image_size_of,
     parse_recipe_args,
     plan_prompt,
+    qa_answer_text,
     qa_messages,
     rank_zero,
     require,
@@ -37,6 +41,7 @@ from grpo_core.config import SFTConfig
 from grpo_core.dist import init_distributed
 from grpo_core.sft import sft_train
 from vlm import encode_prompt
+from vlm.model import number_soft_targets
 
 STAGES = ("qa", "plan")
 TARGETS = ("none", "short", "long", "mix")
@@ -51,6 +56,9 @@ class SFTRecipe:
     # images; a model trained from scratch has not, and a blank image would then measure its robustness to an
     # unseen input rather than how much it relies on what it sees. 0 turns it off.
     image_dropout: float = 0.0
+    # Soft targets for the two decimals of every number: sigma (in hundredths) of a Gaussian over neighbouring
+    # values (vlm.model.number_soft_targets), so 3.62 for 3.64 costs little and 3.12 a lot. 0 = plain one-hot.
+    number_smoothing: float = 0.0
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
     train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10))
@@ -60,6 +68,8 @@ class SFTRecipe:
             raise ValueError(f"stage {self.stage!r} is not one of {list(STAGES)}")
         if self.target not in TARGETS:
             raise ValueError(f"target {self.target!r} is not one of {list(TARGETS)}")
+        if self.number_smoothing < 0:
+            raise ValueError(f"number_smoothing must be >= 0, got {self.number_smoothing}")
         if not 0.0 <= self.image_dropout <= 1.0:
             raise ValueError(f"image_dropout must be in [0, 1], got {self.image_dropout}")
 
@@ -70,9 +80,9 @@ def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple[DrivePr
     examples = []
     for s in samples:
         if recipe.stage == "qa":
-            for qa in s.qa:
-                ids = encode_prompt(tok, qa_messages(s, qa["q"]), n_img)
-                examples.append((DrivePrompt(ids, images.pixels(s), s), completion_ids(tok, qa["a"])))
+            if s.qa:
+                ids = encode_prompt(tok, qa_messages(s), n_img)
+                examples.append((DrivePrompt(ids, images.pixels(s), s), completion_ids(tok, qa_answer_text(s))))
             continue
         mode = recipe.target
         if mode == "mix":
@@ -100,7 +110,11 @@ def run(recipe: SFTRecipe) -> list[dict]:
     model.to(env.device)
     examples = build_examples(recipe, samples, tok, model)
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
-    history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
+    soft = None
+    if recipe.number_smoothing > 0:
+        ids, w = number_soft_targets(tok, recipe.number_smoothing)
+        soft = (ids, w, torch.tensor(tok.encode(".")))
+    history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id, soft_targets=soft)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
