@@ -9,10 +9,6 @@ from __future__ import annotations
 
 import torch
 
-# (ids [V, K] long, weights [V, K] float, after [M] long): target v becomes the distribution weights[v] over ids[v]
-# wherever the previous completion token is one of `after` (e.g. a decimal point); elsewhere targets stay one-hot.
-SoftTargets = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
-
 
 def _logits(h: torch.Tensor, weight: torch.Tensor, temperature: float) -> torch.Tensor:
     # [n, H] x [V, H] -> [n, V], then fp32 (fp64 stays fp64 so gradcheck works) before dividing by temperature.
@@ -22,8 +18,7 @@ def _logits(h: torch.Tensor, weight: torch.Tensor, temperature: float) -> torch.
 
 class _ChunkedTokenLogProb(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, h, weight, targets, temperature, chunk, soft_w=None):
-        # h [N, H], weight [V, H], targets [N] or [N, K] with soft_w [N, K] (rows summing to 1)
+    def forward(ctx, h, weight, targets, temperature, chunk):  # h [N, H], weight [V, H], targets [N]
         with torch.autocast(h.device.type, enabled=False):
             out_dtype = torch.promote_types(h.dtype, torch.float32)
             logp = torch.empty(h.shape[0], dtype=out_dtype, device=h.device)  # [N]
@@ -33,17 +28,17 @@ class _ChunkedTokenLogProb(torch.autograd.Function):
                 z = _logits(h[s : s + chunk], weight, temperature)  # [n, V]
                 lse_c = torch.logsumexp(z, dim=-1)  # [n]
                 lse[s : s + chunk] = lse_c
-                logp[s : s + chunk] = _target_logit(z, targets[s : s + chunk], soft_w, s, chunk) - lse_c
+                logp[s : s + chunk] = z.gather(1, targets[s : s + chunk, None]).squeeze(1) - lse_c
                 p = torch.exp(z - lse_c[:, None])
                 entropy[s : s + chunk] = lse_c - (p * z).sum(dim=-1)
-        ctx.save_for_backward(h, weight, targets, lse, soft_w)
+        ctx.save_for_backward(h, weight, targets, lse)
         ctx.temperature, ctx.chunk = temperature, chunk
         ctx.mark_non_differentiable(entropy)
         return logp, entropy
 
     @staticmethod
     def backward(ctx, grad_logp, _grad_entropy):  # grad_logp [N]
-        h, weight, targets, lse, soft_w = ctx.saved_tensors
+        h, weight, targets, lse = ctx.saved_tensors
         t, chunk = ctx.temperature, ctx.chunk
         grad_h = torch.empty_like(h) if ctx.needs_input_grad[0] else None
         grad_w = torch.zeros(weight.shape, dtype=lse.dtype, device=weight.device) if ctx.needs_input_grad[1] else None
@@ -51,25 +46,15 @@ class _ChunkedTokenLogProb(torch.autograd.Function):
             for s in range(0, h.shape[0], chunk):
                 hc, g = h[s : s + chunk], grad_logp[s : s + chunk]
                 z = _logits(hc, weight, t)  # [n, V]
-                # d logp / d z = onehot(target) - softmax(z) (soft: sum_k w_k onehot(t_k)); 1/T from z = raw / T.
+                # d logp / d z = onehot(target) - softmax(z); the 1/T comes from z = raw / T.
                 dz = torch.exp(z - lse[s : s + chunk, None]).mul_(-g[:, None])
-                if soft_w is None:
-                    dz.scatter_add_(1, targets[s : s + chunk, None], g[:, None])
-                else:
-                    dz.scatter_add_(1, targets[s : s + chunk], g[:, None] * soft_w[s : s + chunk].to(dz.dtype))
+                dz.scatter_add_(1, targets[s : s + chunk, None], g[:, None])
                 dz.div_(t)
                 if grad_h is not None:
                     grad_h[s : s + chunk] = (dz.to(h.dtype) @ weight.to(h.dtype)).to(h.dtype)
                 if grad_w is not None:
                     grad_w += dz.t() @ hc.to(dz.dtype)
-        return grad_h, (grad_w.to(weight.dtype) if grad_w is not None else None), None, None, None, None
-
-
-def _target_logit(z: torch.Tensor, targets: torch.Tensor, soft_w: torch.Tensor | None, s: int, chunk: int):
-    """z [n, V] -> [n]: z[target], or sum_k w_k z[t_k] for soft targets."""
-    if soft_w is None:
-        return z.gather(1, targets[:, None]).squeeze(1)
-    return (z.gather(1, targets) * soft_w[s : s + chunk].to(z.dtype)).sum(1)
+        return grad_h, (grad_w.to(weight.dtype) if grad_w is not None else None), None, None, None
 
 
 def token_logprobs(
@@ -78,40 +63,15 @@ def token_logprobs(
     targets: torch.Tensor,  # [N] long
     temperature: float = 1.0,
     chunk: int = 1024,
-    soft: SoftTargets | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """log softmax(h W^T / T)[target] per row and the entropy of that distribution: ([N] fp32, [N] fp32, no grad).
-
-    With `soft` = (ids [N, K], weights [N, K]) per row, target t is replaced by the distribution putting weights[n, k]
-    on ids[n, k], and the first output is sum_k w_k log p(ids[n, k]) (the negative cross-entropy against it)."""
+    """log softmax(h W^T / T)[target] per row and the entropy of that distribution: ([N] fp32, [N] fp32, no grad)."""
     if hidden.ndim != 2 or targets.shape != hidden.shape[:1]:
         raise ValueError(f"hidden must be [N, H] and targets [N], got {tuple(hidden.shape)}, {tuple(targets.shape)}")
     if weight.ndim != 2 or weight.shape[1] != hidden.shape[1]:
         raise ValueError(f"weight must be [V, {hidden.shape[1]}], got {tuple(weight.shape)}")
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
-    if soft is None:
-        return _ChunkedTokenLogProb.apply(hidden, weight, targets, float(temperature), int(chunk))
-    ids, w = soft
-    if ids.shape != w.shape or ids.ndim != 2 or ids.shape[0] != hidden.shape[0]:
-        raise ValueError(f"soft targets must be ids and weights of shape [N={hidden.shape[0]}, K], got "
-                         f"{tuple(ids.shape)} and {tuple(w.shape)}")
-    return _ChunkedTokenLogProb.apply(hidden, weight, ids, float(temperature), int(chunk), w)
-
-
-def soft_rows(ids: torch.Tensor, mask: torch.Tensor, soft: SoftTargets) -> tuple[torch.Tensor, torch.Tensor]:
-    """ids, mask [B, T] -> per masked token (ids [N, K], weights [N, K]): the table's row where the previous token
-    is in `after`, the one-hot row (t, weight 1, then t at weight 0) elsewhere."""
-    table_ids, table_w, after = soft
-    prev = torch.nn.functional.pad(ids[:, :-1], (1, 0), value=-1)[mask]  # [N]
-    t = ids[mask]  # [N]
-    use = torch.isin(prev, after)  # [N]
-    k = table_ids.shape[1]
-    onehot_w = torch.zeros(k, dtype=table_w.dtype, device=ids.device)
-    onehot_w[0] = 1.0
-    rows_ids = torch.where(use[:, None], table_ids[t], t[:, None].expand(-1, k))
-    rows_w = torch.where(use[:, None], table_w[t], onehot_w)
-    return rows_ids, rows_w
+    return _ChunkedTokenLogProb.apply(hidden, weight, targets, float(temperature), int(chunk))
 
 
 def completion_logprobs(
@@ -121,16 +81,13 @@ def completion_logprobs(
     mask: torch.Tensor,  # [B, T] bool
     temperature: float = 1.0,
     chunk: int = 1024,
-    soft: SoftTargets | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-token log-probs and entropies of the completion tokens: ([B, T] fp32, [B, T] fp32), 0 where mask is False.
-    `soft`: see `token_logprobs` (SFT only; GRPO's ratios need the exact log-probs)."""
+    """Per-token log-probs and entropies of the completion tokens: ([B, T] fp32, [B, T] fp32), 0 where mask is False."""
     if hidden.shape[:2] != ids.shape or mask.shape != ids.shape:
         raise ValueError(
             f"hidden {tuple(hidden.shape)}, ids {tuple(ids.shape)} and mask {tuple(mask.shape)} must agree on [B, T]"
         )
-    rows = None if soft is None else soft_rows(ids, mask, soft)
-    logp_flat, ent_flat = token_logprobs(hidden[mask], weight, ids[mask], temperature, chunk, rows)  # [N], [N]
+    logp_flat, ent_flat = token_logprobs(hidden[mask], weight, ids[mask], temperature, chunk)  # [N], [N]
     logp = hidden.new_zeros(ids.shape, dtype=logp_flat.dtype).masked_scatter(mask, logp_flat)
     entropy = hidden.new_zeros(ids.shape, dtype=ent_flat.dtype).masked_scatter(mask, ent_flat)
     return logp, entropy

@@ -50,10 +50,8 @@ def policy_logprobs(
     gen_mask: torch.Tensor,  # [b, Tc] bool
     temperature: float,
     chunk: int,
-    soft: Any = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-token log-probs and entropies [b, Tc] of `ids` under the policy at `temperature`; 0 off the mask.
-    `soft`: soft targets for SFT (`grpo_core.logprobs.token_logprobs`).
 
     Columns after the last generated token of these rows are never run through the model.
     """
@@ -64,7 +62,7 @@ def policy_logprobs(
         return zeros, zeros.clone()
     t = int(cols.max()) + 1
     hidden = policy.completion_hidden(ctx, prompt_index, ids[:, :t], gen_mask[:, :t])  # [b, t, H]
-    lp, ent = completion_logprobs(hidden, weight, ids[:, :t], gen_mask[:, :t], temperature, chunk, soft)
+    lp, ent = completion_logprobs(hidden, weight, ids[:, :t], gen_mask[:, :t], temperature, chunk)
     if t == ids.shape[1]:
         return lp, ent
     pad = (0, ids.shape[1] - t)

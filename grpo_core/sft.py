@@ -17,7 +17,6 @@ import torch
 
 from grpo_core.config import SFTConfig
 from grpo_core.dist import DistEnv, init_distributed, reduce_sums, shard_range
-from grpo_core.logprobs import SoftTargets
 from grpo_core.losses import masked_sum
 from grpo_core.rollout import policy_logprobs
 from grpo_core.train_common import (
@@ -57,15 +56,9 @@ def sft_train(
     cfg: SFTConfig,
     env: DistEnv | None = None,
     pad_id: int = 0,
-    soft_targets: SoftTargets | None = None,
 ) -> list[dict[str, float]]:
-    """Train `policy` on (prompt, completion ids) pairs. Returns per-step metrics reduced over ranks.
-
-    `soft_targets` (ids [V, K], weights [V, K]) replaces each target token's one-hot by a distribution (e.g. a
-    number token by its neighbouring values); the loss is then the cross-entropy against it."""
+    """Train `policy` on (prompt, completion ids) pairs. Returns per-step metrics reduced over ranks."""
     cfg.validate()
-    if soft_targets is not None:
-        soft_targets = tuple(t.to(policy.output_embedding().device) for t in soft_targets)
     env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
     device = policy.output_embedding().device
     if hasattr(policy, "set_gradient_checkpointing"):
@@ -92,8 +85,7 @@ def sft_train(
         nll_sum = torch.zeros((), dtype=torch.float64)
         for sl in micro_slices(len(order), cfg.micro_batch_size):
             with autocast(device, cfg.bf16):
-                logp, _ = policy_logprobs(policy, ctx, rows[sl], ids[sl], mask[sl], 1.0, cfg.logprob_chunk,
-                                          soft_targets)
+                logp, _ = policy_logprobs(policy, ctx, rows[sl], ids[sl], mask[sl], 1.0, cfg.logprob_chunk)
             nll = -masked_sum(logp, mask[sl])
             (nll / n_tok).backward()
             nll_sum += nll.detach().double().cpu()

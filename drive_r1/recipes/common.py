@@ -18,7 +18,6 @@ import torch
 from data.schema import PlanningSample
 from data.text import SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, format_user_prompt
 from drive_r1.config import ConfigError, load_config
-from vlm.model import init_number_embeddings
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
 from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE
 
@@ -35,7 +34,6 @@ class ModelSection:
     image_size: int = 0  # ViT input size of a fresh model; 0 = the preset's
     freeze_vision: bool = False  # keep the vision encoder (and its projector) fixed during training
     init_seed: int = 0  # seed of a fresh model's random weights
-    number_init: bool = False  # a fresh model's number tokens start with value-encoding embeddings (vlm.model)
 
 
 @dataclass
@@ -131,10 +129,7 @@ def fresh_model(section: ModelSection, tok: Tokenizer) -> VLM:
     cfg.pad_token_id = tok.pad_id
     cfg.stop_token_ids = stop_token_ids(tok)
     gen = torch.Generator().manual_seed(section.init_seed)
-    model = VLM(cfg).init_weights(generator=gen)
-    if section.number_init:
-        init_number_embeddings(model, tok, generator=gen)
-    return model
+    return VLM(cfg).init_weights(generator=gen)
 
 
 def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VLM, Tokenizer]:

@@ -15,8 +15,6 @@ from __future__ import annotations
 import random
 from dataclasses import dataclass, field
 
-import torch
-
 from data.schema import read_samples
 from data.text import format_target
 from drive_r1.config import ConfigError, to_toml
@@ -41,7 +39,6 @@ from grpo_core.config import SFTConfig
 from grpo_core.dist import init_distributed
 from grpo_core.sft import sft_train
 from vlm import encode_prompt
-from vlm.model import number_soft_targets
 
 STAGES = ("qa", "plan")
 TARGETS = ("none", "short", "long", "mix")
@@ -56,9 +53,6 @@ class SFTRecipe:
     # images; a model trained from scratch has not, and a blank image would then measure its robustness to an
     # unseen input rather than how much it relies on what it sees. 0 turns it off.
     image_dropout: float = 0.0
-    # Soft targets for the two decimals of every number: sigma (in hundredths) of a Gaussian over neighbouring
-    # values (vlm.model.number_soft_targets), so 3.62 for 3.64 costs little and 3.12 a lot. 0 = plain one-hot.
-    number_smoothing: float = 0.0
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
     train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10))
@@ -68,8 +62,6 @@ class SFTRecipe:
             raise ValueError(f"stage {self.stage!r} is not one of {list(STAGES)}")
         if self.target not in TARGETS:
             raise ValueError(f"target {self.target!r} is not one of {list(TARGETS)}")
-        if self.number_smoothing < 0:
-            raise ValueError(f"number_smoothing must be >= 0, got {self.number_smoothing}")
         if not 0.0 <= self.image_dropout <= 1.0:
             raise ValueError(f"image_dropout must be in [0, 1], got {self.image_dropout}")
 
@@ -110,11 +102,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
     model.to(env.device)
     examples = build_examples(recipe, samples, tok, model)
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
-    soft = None
-    if recipe.number_smoothing > 0:
-        ids, w = number_soft_targets(tok, recipe.number_smoothing)
-        soft = (ids, w, torch.tensor(tok.encode(".")))
-    history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id, soft_targets=soft)
+    history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
