@@ -126,26 +126,24 @@ class Pipeline:
                            str(d.val), "--seed", str(d.seed), "--image-size", str(d.image_size)], distributed=False)
 
     def train_sft(self) -> None:
-        """Stage-1 QA, then every planning row from the stage-1 model for the same number of steps, as in the paper:
-        the no-CoT model (trajectory-only targets; it also judges difficulty), the long-only and short-only CoT
-        baselines, and the fast-and-slow mix, whose data needs the no-CoT model's scores first.
+        """Stage-1 QA -> the no-CoT probe -> fast-and-slow split -> stage-2 runs, all from the probe.
 
-        Rows that do not wait on each other run side by side: [no-CoT, short-only], the fast-and-slow split,
-        then [fast-and-slow, long-only].
+        Every row of the table continues the probe for the same number of steps (stage2.toml), so the rows
+        differ only in their targets: trajectory only (the no-CoT row), fast-and-slow, long only, short only.
         """
-        train = self.data_dir / "train.jsonl"
-        self._train("stage1", "sft", "stage1_qa.toml", [f"data.train={train}"])
-        init = f"model.init={self.model('stage1')}"
-        nocot = self._train_args("nocot", "sft", "nocot.toml", [f"data.train={train}", init])
-        short = self._train_args("cot_short", "sft", "stage2.toml", [f"data.train={train}", init, "target=short"])
-        self._run_parallel([nocot, short] if self.cfg.baselines else [nocot])
+        train = f"data.train={self.data_dir / 'train.jsonl'}"
+        self._train("stage1", "sft", "stage1_qa.toml", [train])
+        self._train("probe", "sft", "nocot.toml", [train, f"model.init={self.model('stage1')}"])
         stage2 = self.runs / "stage2" / "train.jsonl"
-        self._run("fast-slow", ["data", "fast-slow", "--model", str(self.model("nocot")), "--data", str(train),
-                                "--out", str(stage2), "--quantile", str(self.cfg.quantile),
-                                "--limit", str(self.cfg.fast_slow_limit)] + (["--bf16"] if self.cfg.bf16 else []))
-        mix = self._train_args("cot_mix", "sft", "stage2.toml", [f"data.train={stage2}", init, "target=mix"])
-        long = self._train_args("cot_long", "sft", "stage2.toml", [f"data.train={train}", init, "target=long"])
-        self._run_parallel([mix, long] if self.cfg.baselines else [mix])
+        self._run("fast-slow", ["data", "fast-slow", "--model", str(self.model("probe")), "--data",
+                                str(self.data_dir / "train.jsonl"), "--out", str(stage2),
+                                "--quantile", str(self.cfg.quantile), "--limit", str(self.cfg.fast_slow_limit)]
+                  + (["--bf16"] if self.cfg.bf16 else []))
+        init = f"model.init={self.model('probe')}"
+        targets = ["none", "mix"] + (["long", "short"] if self.cfg.baselines else [])
+        names = {"none": "nocot", "mix": "cot_mix", "long": "cot_long", "short": "cot_short"}
+        self._run_parallel([self._train_args(names[t], "sft", "stage2.toml", [f"data.train={stage2}", init,
+                                                                              f"target={t}"]) for t in targets])
 
     def train_grpo(self) -> None:
         self._train("grpo", "grpo", "grpo.toml", [f"data.train={self.data_dir / 'train.jsonl'}",
