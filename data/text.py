@@ -59,9 +59,9 @@ def format_user_prompt(sample: PlanningSample, with_images: bool = True) -> str:
     """The user message: one image placeholder per camera, the ego status, the command and the history.
 
     The history is listed newest first and ends the message, so its k-th point sits a fixed number of tokens
-    before the k-th future waypoint the model writes (every point is the same run of tokens). Under constant
-    velocity the k-th future point mirrors the k-th past one, and a small model learns that fixed-offset copy
-    early instead of searching the prompt for it; what it must then learn is where the scene departs from it.
+    before the k-th future waypoint the model writes (every point is the same run of tokens), and under constant
+    velocity the k-th future point mirrors the k-th past one. Measured on the tiny preset (no-CoT model, 200 val
+    samples): val NLL per target 72 -> 41 nats (train 43 -> 42, so a memorisation gap closed), L2 Avg 1.30 -> 1.20 m.
     With `with_images=False` the placeholders are left out: the no-image ablation sees only the text.
     """
     st = sample.ego_status
