@@ -74,7 +74,7 @@ def test_grpo_metrics_finite(demo_run):
     assert all(r["completion/length_mean"] > 0 for r in rows)
 
 
-def test_fresh_deletes_only_a_pipeline_run_directory(tmp_path, capsys):
+def test_fresh_deletes_only_a_pipeline_run_directory(tmp_path):
     from drive_r1.pipeline import main
 
     foreign = tmp_path / "mine"

@@ -26,7 +26,6 @@ from drive_r1.recipes.common import (
     qa_answer_text,
     qa_messages,
     split_qa_answers,
-    stop_token_ids,
     write_json,
 )
 from drive_r1.recipes.grpo import decode_completions
