@@ -199,6 +199,8 @@ def _qa_lead(f, rng):
 def _qa_braking(f, rng):
     q = _pick(rng, ["Is the vehicle ahead braking?", "Are the brake lights of the lead vehicle on?"])
     lead = f["lead"]
+    if lead is None:
+        return "target attributes", q, "There is no vehicle ahead in my lane."
     return "target attributes", q, ("Yes, its brake lights are on." if lead["braking"] else "No, it is not braking.")
 
 
@@ -232,26 +234,23 @@ def _qa_decision(f, rng):
     return "ego decision", q, f"{_decision_phrase(f)[0].upper()}{_decision_phrase(f)[1:]}. {format_decision(f['meta_action'])}"
 
 
+PERCEPTION_QA = (_qa_light, _qa_ped, _qa_lead, _qa_braking, _qa_blocked, _qa_bend)
+
+
 def qa_pairs(f: dict[str, Any], rng: np.random.Generator) -> list[dict[str, str]]:
-    """4-6 QA pairs: the questions about the decisive cue first, then a seeded pick of the others."""
-    cue = f["cue"]
-    first = []
-    if f["light"] is not None:
-        first.append(_qa_light)
-    if cue.startswith("pedestrian"):
-        first.append(_qa_ped)
-    if cue.startswith("blocked"):
-        first.append(_qa_blocked)
-    if f["lead"] is not None:
-        first += [_qa_lead, _qa_braking]
-    if cue == "curve":
-        first.append(_qa_bend)
-    rest = [g for g in (_qa_light, _qa_ped, _qa_lead, _qa_blocked, _qa_bend, _qa_knowledge) if g not in first]
-    order = [rest[i] for i in rng.permutation(len(rest))]
-    n = int(rng.integers(3, 5))  # plus the decision question: 4-5 pairs
-    chosen = (first + order)[:n] + [_qa_decision]
+    """The six perception questions in a seeded order, the traffic-knowledge question half the time, then the
+    decision question: 7-8 pairs.
+
+    Every scene gets the same question set, so a question never gives its answer away ("Are the brake lights of
+    the lead vehicle on?" would say that there is a lead vehicle) and only the images can answer it. Measured on
+    the tiny preset (200 packed stage-1 steps, 100 val scenes): with the questions about the scene's own cue asked
+    first, blank images scored 54 % exact answers against 55 % with the images -- the model had learned not to
+    look at all."""
+    gens = [PERCEPTION_QA[i] for i in rng.permutation(len(PERCEPTION_QA))]
+    if rng.random() < 0.5:
+        gens.insert(int(rng.integers(0, len(gens) + 1)), _qa_knowledge)
     out = []
-    for gen in chosen:
+    for gen in gens + [_qa_decision]:
         domain, q, a = gen(f, rng)
         out.append({"domain": domain, "q": q, "a": a})
     return out

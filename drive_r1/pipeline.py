@@ -39,6 +39,9 @@ class DataStep:
 @dataclass
 class PipelineConfig:
     data: DataStep = field(default_factory=DataStep)  # `make data`
+    stage2_from: str = "probe"  # "stage1": every planning row starts from the stage-1 model, as in the paper (the
+    # no-CoT row is the probe itself); "probe": the rows continue the no-CoT probe (more steps on numbers, but the
+    # probe forgets what stage-1 taught about the images)
     quantile: float = 0.5  # fast-and-slow: scenes whose no-CoT error is above this quantile get long CoT
     baselines: bool = True  # also train the long-only and short-only CoT models (the table's RP-CoT rows)
     eval_limit: int = 0  # evaluate on the first N val samples (0 = all)
@@ -126,24 +129,42 @@ class Pipeline:
                            str(d.val), "--seed", str(d.seed), "--image-size", str(d.image_size)], distributed=False)
 
     def train_sft(self) -> None:
-        """Stage-1 QA -> the no-CoT probe -> fast-and-slow split -> stage-2 runs, all from the probe.
+        """Stage-1 QA, the no-CoT probe (trajectory-only targets; it judges difficulty), the fast-and-slow split, and
+        the stage-2 rows: fast-and-slow, and the long-only and short-only baselines.
 
-        Every row of the table continues the probe for the same number of steps (stage2.toml), so the rows
-        differ only in their targets: trajectory only (the no-CoT row), fast-and-slow, long only, short only.
+        `stage2_from = "stage1"` (the paper): every planning row starts from the stage-1 model for the same steps and
+        the probe is the no-CoT row. Rows that do not wait on each other run side by side: [no-CoT, short-only],
+        the split, then [fast-and-slow, long-only].
+        `stage2_from = "probe"`: every row, the no-CoT row included, continues the probe for stage2.toml's steps.
         """
-        train = f"data.train={self.data_dir / 'train.jsonl'}"
-        self._train("stage1", "sft", "stage1_qa.toml", [train])
-        self._train("probe", "sft", "nocot.toml", [train, f"model.init={self.model('stage1')}"])
+        if self.cfg.stage2_from not in ("stage1", "probe"):
+            raise SystemExit(f"pipeline: stage2_from = {self.cfg.stage2_from!r}; choose 'stage1' or 'probe'")
+        train = self.data_dir / "train.jsonl"
+        self._train("stage1", "sft", "stage1_qa.toml", [f"data.train={train}"])
+        paper = self.cfg.stage2_from == "stage1"
+        init = f"model.init={self.model('stage1')}"
+        probe = self._train_args("nocot" if paper else "probe", "sft", "nocot.toml", [f"data.train={train}", init])
+        if paper:
+            short = self._train_args("cot_short", "sft", "stage2.toml", [f"data.train={train}", init, "target=short"])
+            self._run_parallel([probe, short] if self.cfg.baselines else [probe])
+        else:
+            self._run(*probe)
         stage2 = self.runs / "stage2" / "train.jsonl"
-        self._run("fast-slow", ["data", "fast-slow", "--model", str(self.model("probe")), "--data",
-                                str(self.data_dir / "train.jsonl"), "--out", str(stage2),
-                                "--quantile", str(self.cfg.quantile), "--limit", str(self.cfg.fast_slow_limit)]
-                  + (["--bf16"] if self.cfg.bf16 else []))
-        init = f"model.init={self.model('probe')}"
-        targets = ["none", "mix"] + (["long", "short"] if self.cfg.baselines else [])
-        names = {"none": "nocot", "mix": "cot_mix", "long": "cot_long", "short": "cot_short"}
-        self._run_parallel([self._train_args(names[t], "sft", "stage2.toml", [f"data.train={stage2}", init,
-                                                                              f"target={t}"]) for t in targets])
+        self._run("fast-slow", ["data", "fast-slow", "--model", str(self.model(probe[0])), "--data", str(train),
+                                "--out", str(stage2), "--quantile", str(self.cfg.quantile),
+                                "--limit", str(self.cfg.fast_slow_limit)] + (["--bf16"] if self.cfg.bf16 else []))
+        if not paper:
+            init = f"model.init={self.model('probe')}"
+        mix = self._train_args("cot_mix", "sft", "stage2.toml", [f"data.train={stage2}", init, "target=mix"])
+        # the paper's rows see every training scene (set fast_slow_limit = 0); probe rows share the scored subset
+        rows = f"data.train={train if paper else stage2}"
+        long = self._train_args("cot_long", "sft", "stage2.toml", [rows, init, "target=long"])
+        jobs = [mix, long] if self.cfg.baselines else [mix]
+        if not paper:
+            nocot = self._train_args("nocot", "sft", "stage2.toml", [rows, init, "target=none"])
+            short = self._train_args("cot_short", "sft", "stage2.toml", [rows, init, "target=short"])
+            jobs = [nocot, mix] + ([long, short] if self.cfg.baselines else [])
+        self._run_parallel(jobs)
 
     def train_grpo(self) -> None:
         self._train("grpo", "grpo", "grpo.toml", [f"data.train={self.data_dir / 'train.jsonl'}",

@@ -60,7 +60,7 @@ def test_cot_names_the_cue_that_drives_the_decision(items):
 def test_qa_answers_match_the_scene_facts(items):
     for it in items:
         f, qa = it.facts, it.sample.qa
-        assert 4 <= len(qa) <= 6
+        assert 7 <= len(qa) <= 8 and qa[-1]["domain"] == "ego decision"
         assert all(x["domain"] in QA_DOMAINS for x in qa)
         for x in qa:
             q, a = x["q"], x["a"]
@@ -75,7 +75,8 @@ def test_qa_answers_match_the_scene_facts(items):
                 lead = f["lead"]
                 assert (distance_bracket(lead["distance"]) in a) if lead else a.startswith("There is no vehicle")
             elif "braking" in q or "brake lights" in q:
-                assert a.startswith("Yes") == f["lead"]["braking"]
+                lead = f["lead"]
+                assert a.startswith("Yes") == lead["braking"] if lead else a.startswith("There is no vehicle")
             elif "blocked" in q or "obstacle in your lane" in q:
                 assert a.startswith("Yes") == (f["blocked"] is not None)
             elif "continue in your lane" in q:
@@ -84,6 +85,14 @@ def test_qa_answers_match_the_scene_facts(items):
                 assert (f["bend"] in a) if f["bend"] != "straight" else ("straight" in a)
             elif x["domain"] == "ego decision":
                 assert a.endswith(format_decision(f["meta_action"]))
+
+
+def test_every_scene_gets_the_same_question_set(items):
+    # Two questions per perception domain in every scene, whatever it holds: the questions cannot leak the cue.
+    for it in items:
+        domains = [x["domain"] for x in it.sample.qa]
+        assert [domains.count(d) for d in ("element recognition", "target attributes", "traffic graph")] == [2, 2, 2]
+        assert domains.count("ego decision") == 1 and domains.count("traffic knowledge") <= 1
 
 
 def test_phrasings_vary_but_a_seed_fixes_them(items):

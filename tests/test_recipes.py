@@ -56,6 +56,10 @@ def test_wrong_typed_value(world):
 
 def test_missing_model_directory(world, tmp_path):
     one_line_error(cli("eval", "--model", str(tmp_path / "nope"), "--data", str(world / "val.jsonl")), "nope")
+    one_line_error(cli("eval-qa", "--model", str(tmp_path / "nope"), "--data", str(world / "val.jsonl")), "nope")
+    one_line_error(cli("data", "fast-slow", "--model", str(tmp_path / "nope"), "--data", str(world / "train.jsonl"),
+                       "--out", str(tmp_path / "s2.jsonl")), "nope")
+    assert not (tmp_path / "s2.jsonl").exists()
     one_line_error(cli("train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
                        "--set", f"model.init={tmp_path / 'nope'}", "--set", f"data.train={world / 'train.jsonl'}"),
                    "nope")

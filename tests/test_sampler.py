@@ -166,6 +166,29 @@ def test_completion_hidden_grad_and_frozen_vision(setup):
         model.zero_grad(set_to_none=True)
 
 
+def test_trainable_vision_is_encoded_where_used(setup):
+    # prepare() skips the no-grad ViT pass a training step would throw away; a no-grad use encodes every
+    # prompt's images once, caches them, and gives the same hidden states as the grad path.
+    model, tok, prompts = setup
+    ctx = model.prepare(prompts)
+    assert all(f is None for f in ctx.vit_features)
+    comp = torch.full((3, 4), 30)
+    mask = torch.ones(3, 4, dtype=torch.bool)
+    with torch.no_grad():
+        h0 = model.completion_hidden(ctx, torch.arange(3), comp, mask)
+    cached = list(ctx.vit_features)
+    assert [f is None for f in cached] == [False, True, False]  # the second prompt has no image
+    assert not any(f.requires_grad for f in cached if f is not None)
+    with torch.no_grad():
+        model.completion_hidden(ctx, torch.arange(3), comp, mask)
+    assert all(a is b for a, b in zip(cached, ctx.vit_features))  # the second pass reused them
+    h1 = model.completion_hidden(ctx, torch.arange(3), comp, mask)
+    h1.sum().backward()
+    torch.testing.assert_close(h1.detach(), h0)
+    assert model.vision_model.embeddings.patch_embedding.weight.grad.abs().sum() > 0
+    model.zero_grad(set_to_none=True)
+
+
 def test_trainable_vision_and_gradient_checkpointing_give_same_grads(setup):
     model, tok, prompts = setup
     ctx = model.prepare(prompts)

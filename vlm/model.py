@@ -131,7 +131,8 @@ class VLMContext:
 
     input_ids: list[torch.Tensor]  # per prompt [L_p] long
     pixel_values: list[torch.Tensor | None]  # per prompt, kept to recompute features when the ViT trains
-    vit_features: list[torch.Tensor | None]  # per prompt [n_images, tokens, 4C] (before mlp1), no grad
+    vit_features: list[torch.Tensor | None]  # per prompt [n_images, tokens, 4C] (before mlp1), no grad; None until
+    # first needed when the ViT trains (training recomputes them with grad, so an eager no-grad pass would be wasted)
     lengths: torch.Tensor  # [P] long
 
 
@@ -205,33 +206,45 @@ class VLM(nn.Module):
 
     # ---- Policy protocol -------------------------------------------------------------------------------------
     def prepare(self, prompts: Sequence[VLMPrompt]) -> VLMContext:
-        """Token ids to tensors and the vision encoder run once per prompt (all images in one batch)."""
+        """Token ids to tensors, and the vision encoder run once over all the prompts' images when it is frozen. A
+        trainable ViT is run where the features are used: with grad in training, else once and cached."""
         if len(prompts) == 0:
             raise ValueError("prepare() needs at least one prompt")
         dev = self.language_model.lm_head.weight.device
         ids = [torch.as_tensor(p.input_ids, dtype=torch.long, device=dev) for p in prompts]
         pix = [None if p.pixel_values is None else p.pixel_values.to(dev) for p in prompts]
-        feats: list[torch.Tensor | None] = [None] * len(prompts)
-        with_images = [i for i, x in enumerate(pix) if x is not None and x.shape[0] > 0]
-        if with_images:
-            with torch.no_grad():
-                all_feats = self.vit_features(torch.cat([pix[i] for i in with_images]))
-            chunks = all_feats.split([pix[i].shape[0] for i in with_images])
-            for i, f in zip(with_images, chunks):
-                feats[i] = f
-        lengths = torch.tensor([len(x) for x in ids], dtype=torch.long, device=dev)
-        return VLMContext(ids, pix, feats, lengths)
+        ctx = VLMContext(ids, pix, [None] * len(prompts), torch.tensor([len(x) for x in ids], dtype=torch.long,
+                                                                         device=dev))
+        if self.vision_frozen():
+            self._encode_missing(ctx, range(len(prompts)))
+        return ctx
+
+    @staticmethod
+    def _has_images(ctx: VLMContext, i: int) -> bool:
+        return ctx.pixel_values[i] is not None and ctx.pixel_values[i].shape[0] > 0
+
+    def _encode_missing(self, ctx: VLMContext, index) -> None:
+        """No-grad ViT features for the prompts in `index` that have images but no cached features: one batch."""
+        todo = [i for i in index if self._has_images(ctx, i) and ctx.vit_features[i] is None]
+        if not todo:
+            return
+        with torch.no_grad():
+            out = self.vit_features(torch.cat([ctx.pixel_values[i] for i in todo]))
+        for i, f in zip(todo, out.split([ctx.pixel_values[i].shape[0] for i in todo])):
+            ctx.vit_features[i] = f
 
     def _prompt_batch(self, ctx: VLMContext, index: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
         """Left-padded embeddings [P, L, H] and valid mask [P, L] for the prompts `index` of ctx."""
         ids, valid = sampler.left_pad([ctx.input_ids[i] for i in index], self.cfg.pad_token_id)
-        recompute = torch.is_grad_enabled() and not self.vision_frozen()
-        feats = []
-        for i in index:
-            if ctx.vit_features[i] is None:
-                continue
-            feats.append(self.vit_features(ctx.pixel_values[i]) if recompute else ctx.vit_features[i])
-        return self.embed(ids, valid, torch.cat(feats) if feats else None), valid
+        with_images = [i for i in index if self._has_images(ctx, i)]
+        if not with_images:
+            return self.embed(ids, valid, None), valid
+        if torch.is_grad_enabled() and not self.vision_frozen():  # the ViT trains: features with grad, every pass
+            feats = self.vit_features(torch.cat([ctx.pixel_values[i] for i in with_images]))  # one ViT batch
+        else:
+            self._encode_missing(ctx, with_images)
+            feats = torch.cat([ctx.vit_features[i] for i in with_images])
+        return self.embed(ids, valid, feats), valid
 
     def generate(
         self,

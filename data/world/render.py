@@ -40,6 +40,10 @@ WHITE, CENTRE_YELLOW = (240, 240, 240), (235, 190, 30)
 CAM_X, CAM_H, CAM_PITCH, CAM_FOV = 1.0, 1.6, math.radians(6.0), math.radians(60.0)
 NEAR = 0.5
 BEV_AHEAD = 55.0  # metres from the ego to the top edge; the ego sits at 75 % of the height
+# Sideways the BEV is zoomed in 2x over forward (0.32 against 0.65 m/px at 112 px), so a 3.5 m lane is 11 px wide
+# and "in my lane or the next one" is readable. Square pixels (36.7 m) gave lanes 5 px wide: a stage-1 model trained
+# 200 steps on them scored the same with blank images as with real ones.
+BEV_HALF_WIDTH = 18.0  # metres from the centre line of the raster to its side edges
 
 
 def _png(img: Image.Image) -> bytes:
@@ -282,10 +286,11 @@ def _convex_hull(px: np.ndarray) -> list[tuple[float, float]]:
 class BEVCamera:
     def __init__(self, size: int):
         self.size = size
-        self.res = BEV_AHEAD / (0.75 * size)  # metres per pixel
+        self.res = BEV_AHEAD / (0.75 * size)  # metres per pixel, forward
+        self.res_lat = 2 * BEV_HALF_WIDTH / size  # metres per pixel, sideways
 
     def px(self, xy: np.ndarray) -> list[tuple[float, float]]:
-        col = self.size / 2 - xy[..., 1] / self.res
+        col = self.size / 2 - xy[..., 1] / self.res_lat
         row = 0.75 * self.size - xy[..., 0] / self.res
         return [tuple(p) for p in np.stack([col, row], -1).round(1).tolist()]
 

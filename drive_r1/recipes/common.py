@@ -15,7 +15,7 @@ from typing import Sequence
 
 import torch
 
-from data.schema import PlanningSample
+from data.schema import PlanningSample, read_samples
 from data.text import SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, format_user_prompt
 from drive_r1.config import ConfigError, load_config
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
@@ -200,6 +200,15 @@ def parse_recipe_args(prog: str, description: str, cls: type, argv: list[str]):
         print("\n".join(describe(cls)))
         raise SystemExit(0)
     return load_config(cls, args.config, args.set)
+
+
+def model_and_samples(model_dir: str | Path, data: str | Path, limit: int = 0) -> list[PlanningSample]:
+    """The checks the eval-like commands share: the model directory exists (a one-line error otherwise), and the
+    samples JSONL reads with its images present, cut to the first `limit` samples when limit > 0."""
+    if not Path(model_dir).is_dir():
+        raise FileNotFoundError(f"{model_dir}: no such model directory")
+    samples = read_samples(data, check_images=True)
+    return samples[:limit] if limit else samples
 
 
 def require(value: str, key: str) -> str:

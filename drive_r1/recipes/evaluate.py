@@ -19,11 +19,12 @@ import tomllib
 import torch
 from tqdm import tqdm
 
-from data.schema import PlanningSample, read_samples, write_jsonl
+from data.schema import PlanningSample, write_jsonl
 from drive_r1.recipes.common import (
     IMAGE_MODES,
     ImageStore,
     image_size_of,
+    model_and_samples,
     plan_prompt,
     rank_zero,
     stop_token_ids,
@@ -104,9 +105,7 @@ def evaluate(
     bf16: bool = False,
 ) -> dict[str, dict]:
     """{variant: score dict} for variants in {'image', 'no_image'}; predictions and scores written under `out`."""
-    samples = read_samples(data, check_images=True)
-    if limit:
-        samples = samples[:limit]
+    samples = model_and_samples(model_dir, data, limit)
     env = init_distributed("auto")
     model, tok = load_pretrained(model_dir, device=env.device)
     cot = model_uses_cot(model_dir) if cot is None else cot
@@ -161,8 +160,6 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--bf16", action="store_true", help="generate under bfloat16 autocast")
     ap.add_argument("--json", action="store_true", help="print the scores as one JSON object on the last line")
     args = ap.parse_args(argv)
-    if not Path(args.model).is_dir():
-        raise FileNotFoundError(f"{args.model}: no such model directory")
     variants = ["image", "no_image"] if args.both else (["no_image"] if args.no_image else ["image"])
     results = evaluate(args.model, args.data, args.out, variants, args.protocol, args.collision, args.image_mode,
                        args.batch_size, args.max_new_tokens, args.limit, bf16=args.bf16)

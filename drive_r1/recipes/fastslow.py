@@ -16,8 +16,8 @@ from typing import Sequence
 
 import numpy as np
 
-from data.schema import PlanningSample, read_samples, write_jsonl
-from drive_r1.recipes.common import write_json
+from data.schema import PlanningSample, write_jsonl
+from drive_r1.recipes.common import model_and_samples, write_json
 from drive_r1.recipes.evaluate import generate_predictions
 from grpo_core.dist import init_distributed, shutdown
 from rewards import parse_many, points_array
@@ -63,11 +63,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--limit", type=int, default=0, help="use only the first N training samples (0 = all)")
     ap.add_argument("--bf16", action="store_true", help="generate under bfloat16 autocast")
     args = ap.parse_args(argv)
-    if not Path(args.model).is_dir():
-        raise FileNotFoundError(f"{args.model}: no such model directory")
-    samples = read_samples(args.data, check_images=True)
-    if args.limit:
-        samples = samples[: args.limit]
+    samples = model_and_samples(args.model, args.data, args.limit)
     env = init_distributed("auto")
     model, tok = load_pretrained(args.model, device=env.device)
     preds = generate_predictions(model, tok, samples, cot=False, batch_size=args.batch_size, max_new_tokens=96,

@@ -12,17 +12,16 @@ from __future__ import annotations
 
 import argparse
 from collections import defaultdict
-from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from data.schema import read_samples
 from drive_r1.recipes.common import (
     DrivePrompt,
     ImageStore,
     completion_ids,
     image_size_of,
+    model_and_samples,
     qa_answer_text,
     qa_messages,
     split_qa_answers,
@@ -80,11 +79,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--limit", type=int, default=0, help="score only the first N samples (0 = all)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     args = ap.parse_args(argv)
-    if not Path(args.model).is_dir():
-        raise FileNotFoundError(f"{args.model}: no such model directory")
-    samples = read_samples(args.data, check_images=True)
-    if args.limit:
-        samples = samples[: args.limit]
+    samples = model_and_samples(args.model, args.data, args.limit)
     model, tok = load_pretrained(args.model)
     image = qa_scores(model, tok, samples, "real", progress=not args.no_progress)
     blank = qa_scores(model, tok, samples, "blank", progress=not args.no_progress)

@@ -1,0 +1,63 @@
+"""Which steps `train-sft` runs, from which init, on which data, and which of them share the cores: both
+`stage2_from` structures, recorded without training anything."""
+
+import pytest
+
+from drive_r1.pipeline import Pipeline
+
+
+def _plan(tmp_path, stage2_from: str, baselines: bool = True) -> list[list[tuple[str, dict]]]:
+    p = Pipeline("micro", tmp_path, 1)
+    p.cfg.stage2_from, p.cfg.baselines = stage2_from, baselines
+    batches = []
+
+    def record(jobs, distributed=True):
+        batch = []
+        for name, args in jobs:
+            sets = dict(args[i + 1].split("=", 1) for i, a in enumerate(args) if a == "--set")
+            if args[:2] == ["data", "fast-slow"]:
+                sets = {"model": args[args.index("--model") + 1]}
+            batch.append((name, sets))
+        batches.append(batch)
+
+    p._run_parallel = record
+    p.train_sft()
+    return batches
+
+
+def _init(sets: dict) -> str:
+    return sets.get("model.init", "").split("/")[-2] if "model.init" in sets else ""
+
+
+def test_paper_structure_starts_every_row_from_stage1(tmp_path):
+    batches = _plan(tmp_path, "stage1")
+    names = [[n for n, _ in b] for b in batches]
+    assert names == [["stage1"], ["nocot", "cot_short"], ["fast-slow"], ["cot_mix", "cot_long"]]
+    rows = {n: s for b in batches for n, s in b}
+    assert {n: _init(rows[n]) for n in ("nocot", "cot_short", "cot_mix", "cot_long")} == dict.fromkeys(
+        ("nocot", "cot_short", "cot_mix", "cot_long"), "stage1")
+    assert rows["fast-slow"]["model"].endswith("nocot/model")  # the no-CoT row judges difficulty
+    assert rows["cot_mix"]["data.train"].endswith("stage2/train.jsonl")
+    assert rows["cot_long"]["data.train"].endswith("data/train.jsonl")
+    assert (rows["cot_mix"]["target"], rows["cot_long"]["target"], rows["cot_short"]["target"]) == (
+        "mix", "long", "short")
+
+
+def test_probe_structure_continues_the_probe(tmp_path):
+    batches = _plan(tmp_path, "probe")
+    names = [[n for n, _ in b] for b in batches]
+    assert names == [["stage1"], ["probe"], ["fast-slow"], ["nocot", "cot_mix", "cot_long", "cot_short"]]
+    rows = {n: s for b in batches for n, s in b}
+    assert _init(rows["probe"]) == "stage1" and rows["fast-slow"]["model"].endswith("probe/model")
+    for n in ("nocot", "cot_mix", "cot_long", "cot_short"):
+        assert _init(rows[n]) == "probe" and rows[n]["data.train"].endswith("stage2/train.jsonl")
+
+
+def test_without_baselines_only_the_fast_and_slow_row_follows(tmp_path):
+    names = [[n for n, _ in b] for b in _plan(tmp_path, "stage1", baselines=False)]
+    assert names == [["stage1"], ["nocot"], ["fast-slow"], ["cot_mix"]]
+
+
+def test_unknown_structure_is_a_one_line_error(tmp_path):
+    with pytest.raises(SystemExit, match="stage2_from = 'nope'"):
+        _plan(tmp_path, "nope")
