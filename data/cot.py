@@ -238,19 +238,17 @@ PERCEPTION_QA = (_qa_light, _qa_ped, _qa_lead, _qa_braking, _qa_blocked, _qa_ben
 
 
 def qa_pairs(f: dict[str, Any], rng: np.random.Generator) -> list[dict[str, str]]:
-    """The six perception questions in a seeded order, the traffic-knowledge question half the time, then the
-    decision question: 7-8 pairs.
+    """The six perception questions in a fixed order (light, pedestrian, lead distance, its brake lights, lane
+    blocked, bend), the traffic-knowledge question half the time, then the decision question: 7-8 pairs.
 
-    Every scene gets the same question set, so a question never gives its answer away ("Are the brake lights of
-    the lead vehicle on?" would say that there is a lead vehicle) and only the images can answer it. Measured on
-    the tiny preset (200 packed stage-1 steps, 100 val scenes): with the questions about the scene's own cue asked
-    first, blank images scored 54 % exact answers against 55 % with the images -- the model had learned not to
-    look at all."""
-    gens = [PERCEPTION_QA[i] for i in rng.permutation(len(PERCEPTION_QA))]
-    if rng.random() < 0.5:
-        gens.insert(int(rng.integers(0, len(gens) + 1)), _qa_knowledge)
+    Every scene gets the same questions, so a question never gives its answer away ("Are the brake lights of the
+    lead vehicle on?" would say that there is a lead vehicle) and only the images can answer it. The order is fixed
+    so that in a packed turn the k-th answer is always about the same thing and a small model need not first find
+    which question it answers. Measured on the tiny preset (packed stage-1, 100 val scenes): with the scene's own
+    cue asked first, 200 steps scored 54 % exact answers with blank images against 55 % with the real ones."""
+    gens = list(PERCEPTION_QA) + ([_qa_knowledge] if rng.random() < 0.5 else []) + [_qa_decision]
     out = []
-    for gen in gens + [_qa_decision]:
+    for gen in gens:
         domain, q, a = gen(f, rng)
         out.append({"domain": domain, "q": q, "a": a})
     return out

@@ -88,11 +88,13 @@ def test_qa_answers_match_the_scene_facts(items):
 
 
 def test_every_scene_gets_the_same_question_set(items):
-    # Two questions per perception domain in every scene, whatever it holds: the questions cannot leak the cue.
+    # The same questions in the same order in every scene, whatever it holds: the questions cannot leak the cue.
     for it in items:
         domains = [x["domain"] for x in it.sample.qa]
         assert [domains.count(d) for d in ("element recognition", "target attributes", "traffic graph")] == [2, 2, 2]
         assert domains.count("ego decision") == 1 and domains.count("traffic knowledge") <= 1
+        assert domains[:6] == ["element recognition"] * 2 + ["target attributes"] * 2 + ["traffic graph"] * 2
+        assert "light" in it.sample.qa[0]["q"] and ("pedestrian" in it.sample.qa[1]["q"] or "walking" in it.sample.qa[1]["q"])
 
 
 def test_phrasings_vary_but_a_seed_fixes_them(items):

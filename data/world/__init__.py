@@ -16,7 +16,7 @@ from ..schema import PlanningSample
 from .generate import WorldSample, generate
 from .render import CAMERAS, render_cameras
 
-GENERATOR_VERSION = "1.1.0"  # 1.1: BEV zoomed in sideways; every scene gets the same QA set
+GENERATOR_VERSION = "1.1.0"  # 1.1: BEV zoomed in sideways, larger light cues; one QA set for all
 SPLIT_IDS = {"train": 0, "val": 1}  # separate random streams, so val never repeats a train scene
 
 

@@ -224,7 +224,7 @@ class FrontCamera:
             return None
         px = self.pix(cam)
         rgb = LIGHT_RGB[scene.light.state]
-        r = max(self.size / 26, self.f * 0.5 / cam[3, 2])
+        r = max(self.size / 16, self.f * 0.5 / cam[3, 2])  # a disc of at least 14 px at 112 px: one ViT patch
 
         def fn(draw):
             w = max(1, int(self.f * 0.2 / cam[0, 2]))
@@ -316,10 +316,10 @@ class BEVCamera:
         if bar is not None:
             # the light's state is painted as its stop line, over any queue, thick enough to read at 112 px
             wide = bar.copy()
-            wide[[0, 3], 0] -= 0.8
-            wide[[1, 2], 0] += 0.8
+            wide[[0, 3], 0] -= 2.0
+            wide[[1, 2], 0] += 2.0
             draw.polygon(self.px(wide), fill=LIGHT_RGB[scene.light.state])
-        r = max(1.5, self.size / 45)
+        r = max(1.5, self.size / 32)
         for p in scene.peds:
             (u, v), = self.px(p.traj[:1, :2])
             draw.ellipse([u - r, v - r, u + r, v + r], fill=COLORS["pedestrian"])
