@@ -1,6 +1,8 @@
 """Which steps `train-sft` runs, from which init, on which data, and which of them share the cores: both
 `stage2_from` structures, recorded without training anything."""
 
+from pathlib import Path
+
 import pytest
 
 from drive_r1.pipeline import Pipeline
@@ -61,3 +63,16 @@ def test_without_baselines_only_the_fast_and_slow_row_follows(tmp_path):
 def test_unknown_structure_is_a_one_line_error(tmp_path):
     with pytest.raises(SystemExit, match="stage2_from = 'nope'"):
         _plan(tmp_path, "nope")
+
+
+@pytest.mark.parametrize("preset", ["micro", "tiny", "tiny-long"])
+def test_every_preset_file_loads(preset):
+    # A stale key in a preset would only fail minutes into `make demo`; load every file now.
+    from drive_r1.config import load_config
+    from drive_r1.recipes.grpo import GRPORecipe
+    from drive_r1.recipes.sft import SFTRecipe
+
+    p = Pipeline(preset, Path("unused"), 1)
+    assert p.cfg.stage2_from in ("stage1", "probe")
+    for name, cls in (("stage1_qa", SFTRecipe), ("nocot", SFTRecipe), ("stage2", SFTRecipe), ("grpo", GRPORecipe)):
+        load_config(cls, p.configs / f"{name}.toml")
