@@ -10,7 +10,7 @@ import torch
 from vlm_testlib import tiny_tokenizer
 
 from vlm import VLM, VLMPrompt, encode_prompt, preset
-from vlm.sampler import SamplingParams, filter_logits, sample_categorical
+from vlm.sampler import SamplingParams, filter_logits, median_number_tokens, number_table, sample_categorical
 
 STOP = 7  # an arbitrary id used as the stop token in the tests below
 
@@ -147,6 +147,68 @@ def test_filter_logits_hand_values():
     assert keep(filter_logits(logits[:, [2, 0, 3, 1]], 0, 0.7)) == [False, True, False, True]  # order-free
 
 
+def _median_number_slow(probs: list[float], values: list[float], argmax: int, keep: float = 0.05) -> int:
+    """One row, written out: the number token nearest the median of the number-token distribution."""
+    nums = sorted((v, i) for i, v in enumerate(values) if not math.isnan(v))
+    mass = sum(probs[i] for _, i in nums)
+    if math.isnan(values[argmax]) or mass <= 0.5:
+        return argmax
+    acc, med = 0.0, None
+    for v, i in nums:
+        acc += probs[i] / mass
+        if acc >= 0.5:
+            med = v
+            break
+    best = max(probs[i] for _, i in nums)
+    cands = [(abs(v - med), -probs[i], i) for v, i in nums if probs[i] >= keep * best]
+    return min(cands)[2]
+
+
+def test_median_number_tokens_hand_values_and_slow_reference():
+    nan = float("nan")
+    # tokens: 0 "a", 1 "10", 2 "11", 3 "12", 4 "13", 5 "b"
+    values = torch.tensor([nan, 10.0, 11.0, 12.0, 13.0, nan])
+    ids, vals = number_table(values, torch.device("cpu"))
+    assert ids.tolist() == [1, 2, 3, 4] and vals.tolist() == [10, 11, 12, 13]
+    rows = [
+        [0.00, 0.40, 0.05, 0.25, 0.30, 0.00],  # mode 10, median 12 (cdf .40 .45 .70)
+        [0.00, 0.10, 0.60, 0.20, 0.10, 0.00],  # mode = median = 11
+        [0.60, 0.30, 0.00, 0.00, 0.10, 0.00],  # argmax is not a number: untouched
+        [0.10, 0.35, 0.00, 0.00, 0.30, 0.25],  # number mass 0.65: 10 holds 0.54 of it, so the median is 10
+        [0.00, 0.50, 0.00, 0.49, 0.00, 0.01],  # median 10 (cdf reaches .5 at 10 after renorm .505)
+        [0.00, 0.45, 0.0045, 0.00, 0.5455, 0.00],  # median 13 (cdf .45 .4545 .4545 1)
+    ]
+    logits = torch.tensor(rows).clamp_min(1e-9).log()
+    got = median_number_tokens(logits, logits.argmax(-1), ids, vals).tolist()
+    assert got == [3, 2, 0, 1, 1, 4]
+    g = torch.Generator().manual_seed(0)
+    vals_v = [nan, 3.0, 7.0, 1.0, nan, 12.0, 5.0, 0.0, 9.0, nan]  # unsorted values, three non-numbers
+    table = number_table(torch.tensor(vals_v), torch.device("cpu"))
+    for _ in range(200):
+        p = torch.rand(len(vals_v), generator=g) ** 3
+        p = p / p.sum()
+        lg = p.log()
+        am = int(lg.argmax())
+        want = _median_number_slow(p.tolist(), vals_v, am)
+        assert int(median_number_tokens(lg[None], lg.argmax(-1, keepdim=True).view(1), *table)) == want
+
+
+def test_greedy_with_number_values_changes_only_number_tokens(setup):
+    model, tok, prompts = setup
+    ctx = model.prepare(prompts)
+    plain = model.generate(ctx, 1, SamplingParams(max_new_tokens=12, greedy=True))
+    values = torch.full((model.cfg.lm.vocab_size,), float("nan"))
+    values[:: 2] = torch.arange(0, model.cfg.lm.vocab_size, 2).float()  # every even id "is a number"
+    med = model.generate(ctx, 1, SamplingParams(max_new_tokens=12, greedy=True, number_values=values))
+    # Up to the first step where the median rule picks another token, the two runs agree token for token, and
+    # that first differing token is a number token in both runs.
+    diff = (plain.ids != med.ids).float().argmax(-1)
+    for row, t in enumerate(diff.tolist()):
+        if bool((plain.ids[row] == med.ids[row]).all()):
+            continue
+        assert plain.ids[row, t] % 2 == 0 and med.ids[row, t] % 2 == 0
+
+
 def test_completion_hidden_grad_and_frozen_vision(setup):
     model, tok, prompts = setup
     for p in model.vision_model.parameters():
@@ -187,6 +249,28 @@ def test_trainable_vision_is_encoded_where_used(setup):
     torch.testing.assert_close(h1.detach(), h0)
     assert model.vision_model.embeddings.patch_embedding.weight.grad.abs().sum() > 0
     model.zero_grad(set_to_none=True)
+
+
+def test_a_second_model_scores_a_context_with_its_own_vit(setup):
+    # GRPO's reference scores the policy's context. Once the policy's ViT has trained the two encoders differ, so
+    # the reference must not reuse the policy's cached features.
+    import copy
+
+    model, tok, prompts = setup
+    ref = copy.deepcopy(model)
+    with torch.no_grad():
+        ref.vision_model.embeddings.patch_embedding.weight.mul_(-2.0)  # as if the policy had moved away
+    comp = torch.full((3, 4), 32)
+    mask = torch.ones(3, 4, dtype=torch.bool)
+    ctx = model.prepare(prompts)
+    with torch.no_grad():
+        h_policy = model.completion_hidden(ctx, torch.arange(3), comp, mask)  # fills the policy's cache
+        h_ref_shared = ref.completion_hidden(ctx, torch.arange(3), comp, mask)
+        h_ref_own = ref.completion_hidden(ref.prepare(prompts), torch.arange(3), comp, mask)
+    torch.testing.assert_close(h_ref_shared, h_ref_own)
+    assert (h_ref_shared[0] - h_policy[0]).abs().max() > 1e-3  # the first prompt has images: they differ
+    torch.testing.assert_close(h_ref_shared[1], h_policy[1])  # the second has none: same weights otherwise
+    assert all(a is b for a, b in zip(ctx.vit_features, ctx.features_of(model)))  # the policy kept its own
 
 
 def test_trainable_vision_and_gradient_checkpointing_give_same_grads(setup):

@@ -80,3 +80,18 @@ def test_save_load_and_foreign_tokenizer_gets_specials(tmp_path):
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(ValueError, match="bad.json: not a valid tokenizer.json"):
         Tokenizer.from_file(tmp_path / "bad.json")
+
+
+def test_number_values_mark_exactly_the_digit_tokens():
+    import math
+
+    tok = tiny_tokenizer()
+    vals = tok.number_values()
+    assert vals.shape == (tok.vocab_size,)
+    text = "(12.05, -7.30) the <think> 42 m"
+    ids = tok.encode(text)
+    pieces = [(tok.decode([i]), vals[i].item()) for i in ids]
+    numbers = [(p, v) for p, v in pieces if not math.isnan(v)]
+    assert all(float(p.strip()) == v for p, v in numbers)  # each digit token's value is its digits
+    assert "".join(p.strip() for p, _ in numbers) == "120573042"  # every digit is in a number token...
+    assert all(math.isnan(v) for p, v in pieces if not p.strip().isdigit())  # ...and nothing else is

@@ -27,6 +27,10 @@ class SamplingParams:
     top_k: int = 0  # 0 = off
     greedy: bool = False
     stop_token_ids: tuple[int, ...] = ()  # generation of a row ends on the first one (it is kept in the output)
+    # Greedy only. [V] float: each number token's value, NaN for every other token (`Tokenizer.number_values`).
+    # When given, a step whose argmax is a number token writes the number token nearest the median of the model's
+    # distribution over number tokens instead (`median_number_tokens`). None = plain argmax.
+    number_values: torch.Tensor | None = None
 
 
 @dataclass
@@ -82,17 +86,55 @@ def sample_categorical(probs: torch.Tensor, generator: torch.Generator | None) -
 
 
 def sample_tokens(
-    logits: torch.Tensor, params: Any, generator: torch.Generator | None
+    logits: torch.Tensor,
+    params: Any,
+    generator: torch.Generator | None,
+    numbers: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """logits [B, V] -> (token [B] long, its log-prob [B] float32 under softmax(logits / T))."""
+    """logits [B, V] -> (token [B] long, its log-prob [B] float32 under softmax(logits / T)).
+
+    numbers: `number_table(params.number_values)`; greedy rows then choose number tokens by `median_number_tokens`."""
     temp = sampling_temperature(params)
     scaled = logits.float() / temp
     logp_all = torch.log_softmax(scaled, dim=-1)
     if params.greedy:
         tok = scaled.argmax(-1)
+        if numbers is not None:
+            tok = median_number_tokens(scaled, tok, *numbers)
     else:
         tok = sample_categorical(filter_logits(scaled, params.top_k, params.top_p).softmax(-1), generator)
     return tok, logp_all.gather(-1, tok[:, None]).squeeze(-1)
+
+
+def median_number_tokens(
+    logits: torch.Tensor, argmax: torch.Tensor, num_ids: torch.Tensor, num_vals: torch.Tensor, keep: float = 0.05
+) -> torch.Tensor:
+    """Regression-aware greedy choice for number tokens (the median form of Lukasik et al., 2024, "Regression-aware
+    inference with LLMs"): under an L1/L2 metric the median of the model's distribution beats its mode.
+
+    logits [B, V]; argmax [B] long (the plain greedy choice); num_ids [N] long, the number tokens sorted by value;
+    num_vals [N] float, their values (ascending). A row whose argmax is a number token and whose mass on number
+    tokens is over one half gets, among the number tokens with at least `keep` x the best one's probability (so a
+    spelling the model never writes there, like " 12" where it writes "12", is not chosen), the one nearest the
+    median value, ties to the likelier. Every other row keeps its argmax. Returns [B] long.
+    Each part of a number is its own choice: the integer token first, then the fraction given that integer.
+    """
+    p = logits.float().softmax(-1).index_select(-1, num_ids)  # [B, N] probability of each number token
+    mass = p.sum(-1)  # [B]
+    cdf = p.cumsum(-1) / mass.clamp_min(1e-12)[:, None]  # [B, N] over number tokens, ascending value
+    med = num_vals[torch.searchsorted(cdf, torch.full_like(mass[:, None], 0.5)).clamp_(max=len(num_ids) - 1)]  # [B, 1]
+    cand = p >= keep * p.max(-1, keepdim=True).values  # [B, N]
+    dist = torch.where(cand, (num_vals[None, :] - med).abs() - 1e-6 * p, torch.inf)  # [B, N]
+    pick = num_ids[dist.argmin(-1)]  # [B]
+    is_num = torch.isin(argmax, num_ids)
+    return torch.where(is_num & (mass > 0.5), pick, argmax)
+
+
+def number_table(values: torch.Tensor, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """[V] values (NaN = not a number) -> (num_ids [N] long, num_vals [N] float32), sorted by value."""
+    ids = torch.nonzero(~torch.isnan(values)).squeeze(-1)
+    vals, order = values[ids].float().sort()
+    return ids[order].to(device), vals.to(device)
 
 
 def left_pad(seqs: Sequence[torch.Tensor], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -177,9 +219,11 @@ def generate(
     finished = torch.zeros(batch, dtype=torch.bool, device=dev)
     # Checking "all rows stopped" is a host sync; on an accelerator do it every few steps only.
     check_every = 1 if dev.type == "cpu" else 8
+    values = getattr(params, "number_values", None)
+    numbers = number_table(values, dev) if params.greedy and values is not None else None
     steps = 0
     for t in range(new):
-        tok, logp = sample_tokens(logits, params, generator)
+        tok, logp = sample_tokens(logits, params, generator, numbers)
         alive = ~finished
         out[:, t] = torch.where(alive, tok, pad_id)
         out_logp[:, t] = torch.where(alive, logp, 0.0)

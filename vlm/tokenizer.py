@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterable, Sequence
 
+import torch
 from tokenizers import Tokenizer as HFTokenizer
 from tokenizers import decoders, models, pre_tokenizers, trainers
 
@@ -88,6 +89,19 @@ class Tokenizer:
 
     def encode_batch(self, texts: Sequence[str]) -> list[list[int]]:
         return [e.ids for e in self.tok.encode_batch(list(texts), add_special_tokens=False)]
+
+    def number_values(self) -> torch.Tensor:
+        """[vocab_size] float32: the value of every token that is a run of digits (an optional leading space
+        allowed: "7", "12", " 42"), NaN for all others. A fraction token after the point ("05") gets its integer
+        value, which orders the fractions correctly when they all have the same number of digits (the micro BPE
+        writes two-decimal fractions as one token; Qwen2's tokenizer writes one digit per token)."""
+        vals = torch.full((self.vocab_size,), float("nan"))
+        for token, i in self.tok.get_vocab(with_added_tokens=False).items():
+            text = self.tok.decode([i])
+            digits = text[1:] if text.startswith(" ") else text
+            if digits.isascii() and digits.isdigit():
+                vals[i] = float(digits)
+        return vals
 
     def decode(self, ids: Sequence[int], skip_special_tokens: bool = False) -> str:
         return self.tok.decode(list(ids), skip_special_tokens=skip_special_tokens)
