@@ -134,6 +134,19 @@ class VLMContext:
     vit_features: list[torch.Tensor | None]  # per prompt [n_images, tokens, 4C] (before mlp1), no grad; None until
     # first needed when the ViT trains (training recomputes them with grad, so an eager no-grad pass would be wasted)
     lengths: torch.Tensor  # [P] long
+    # `vit_features` belong to the model that prepared the context (the first to use it when built by hand). Any
+    # other model that scores the same prompts (GRPO's reference) keeps its own features here, keyed by id(model):
+    # once the policy's ViT has trained, the two encoders no longer agree.
+    owner: int | None = None
+    other_features: dict[int, list[torch.Tensor | None]] = field(default_factory=dict)
+
+    def features_of(self, model: nn.Module) -> list[torch.Tensor | None]:
+        """The per-prompt ViT feature cache of `model`."""
+        if self.owner is None:
+            self.owner = id(model)
+        if id(model) == self.owner:
+            return self.vit_features
+        return self.other_features.setdefault(id(model), [None] * len(self.input_ids))
 
 
 class VLM(nn.Module):
@@ -214,7 +227,7 @@ class VLM(nn.Module):
         ids = [torch.as_tensor(p.input_ids, dtype=torch.long, device=dev) for p in prompts]
         pix = [None if p.pixel_values is None else p.pixel_values.to(dev) for p in prompts]
         ctx = VLMContext(ids, pix, [None] * len(prompts), torch.tensor([len(x) for x in ids], dtype=torch.long,
-                                                                         device=dev))
+                                                                         device=dev), owner=id(self))
         if self.vision_frozen():
             self._encode_missing(ctx, range(len(prompts)))
         return ctx
@@ -223,15 +236,17 @@ class VLM(nn.Module):
     def _has_images(ctx: VLMContext, i: int) -> bool:
         return ctx.pixel_values[i] is not None and ctx.pixel_values[i].shape[0] > 0
 
-    def _encode_missing(self, ctx: VLMContext, index) -> None:
-        """No-grad ViT features for the prompts in `index` that have images but no cached features: one batch."""
-        todo = [i for i in index if self._has_images(ctx, i) and ctx.vit_features[i] is None]
-        if not todo:
-            return
-        with torch.no_grad():
-            out = self.vit_features(torch.cat([ctx.pixel_values[i] for i in todo]))
-        for i, f in zip(todo, out.split([ctx.pixel_values[i].shape[0] for i in todo])):
-            ctx.vit_features[i] = f
+    def _encode_missing(self, ctx: VLMContext, index) -> list[torch.Tensor | None]:
+        """No-grad ViT features, from this model's encoder, for the prompts in `index` that have images but none
+        cached for this model yet: one batch. Returns this model's cache."""
+        cache = ctx.features_of(self)
+        todo = [i for i in index if self._has_images(ctx, i) and cache[i] is None]
+        if todo:
+            with torch.no_grad():
+                out = self.vit_features(torch.cat([ctx.pixel_values[i] for i in todo]))
+            for i, f in zip(todo, out.split([ctx.pixel_values[i].shape[0] for i in todo])):
+                cache[i] = f
+        return cache
 
     def _prompt_batch(self, ctx: VLMContext, index: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
         """Left-padded embeddings [P, L, H] and valid mask [P, L] for the prompts `index` of ctx."""
@@ -242,8 +257,8 @@ class VLM(nn.Module):
         if torch.is_grad_enabled() and not self.vision_frozen():  # the ViT trains: features with grad, every pass
             feats = self.vit_features(torch.cat([ctx.pixel_values[i] for i in with_images]))  # one ViT batch
         else:
-            self._encode_missing(ctx, with_images)
-            feats = torch.cat([ctx.vit_features[i] for i in with_images])
+            cache = self._encode_missing(ctx, with_images)
+            feats = torch.cat([cache[i] for i in with_images])
         return self.embed(ids, valid, feats), valid
 
     def generate(
