@@ -118,3 +118,28 @@ def test_eval_under_torchrun_equals_single_process(world, tmp_path):
     for s in scores:
         s.pop("seconds")  # wall time, the one field that may differ
     assert scores[0] == scores[1]
+
+
+def test_eval_given_cot_writes_the_reference_reasoning_and_the_model_the_waypoints(world, tmp_path):
+    from data.text import TRAJ_OPEN, format_target
+
+    proc = cli("eval", "--model", str(world / "init" / "model"), "--data", str(world / "val.jsonl"),
+               "--max-new-tokens", "8", "--given-cot", "long", "--out", str(tmp_path / "e"))
+    assert proc.returncode == 0, proc.stderr
+    samples = {s.id: s for s in read_samples(world / "val.jsonl")}
+    rows = [json.loads(x) for x in (tmp_path / "e" / "predictions_image.jsonl").read_text().splitlines()]
+    assert len(rows) == 4
+    for r in rows:
+        target = format_target(samples[r["id"]], "long")
+        prefix = target[: target.index(TRAJ_OPEN) + len(TRAJ_OPEN)]
+        assert r["text"].startswith(prefix) and len(r["text"]) > len(prefix)  # then the model's own tokens
+
+
+def test_eval_given_cot_on_a_no_cot_model_is_a_one_line_error(world, tmp_path):
+    run = tmp_path / "nocot"
+    (run / "model").mkdir(parents=True)
+    for f in (world / "init" / "model").iterdir():
+        (run / "model" / f.name).write_bytes(f.read_bytes())
+    (run / "config.toml").write_text('target = "none"\n')
+    one_line_error(cli("eval", "--model", str(run / "model"), "--data", str(world / "val.jsonl"), "--given-cot",
+                       "short"), "given_cot")

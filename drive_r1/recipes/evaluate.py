@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from data.schema import PlanningSample, write_jsonl
+from data.text import TRAJ_OPEN, format_target
 from drive_r1.recipes.common import (
     IMAGE_MODES,
     ImageStore,
@@ -50,7 +51,14 @@ def model_uses_cot(model_dir: str | Path) -> bool:
     return True
 
 
-NUMBER_MODES = ("median", "argmax")
+NUMBER_MODES = ("argmax", "median")
+GIVEN_COT = ("short", "long")
+
+
+def given_cot_prefix(sample: PlanningSample, mode: str) -> str:
+    """The reference answer of `mode` up to and including `<trajectory>`: what `--given-cot` writes for the model."""
+    target = format_target(sample, mode)  # raises, naming the sample, when it has no CoT of this mode
+    return target[: target.index(TRAJ_OPEN) + len(TRAJ_OPEN)]
 
 
 def generate_predictions(
@@ -64,18 +72,28 @@ def generate_predictions(
     env: DistEnv | None = None,
     desc: str = "eval",
     bf16: bool = False,
-    numbers: str = "median",
+    numbers: str = "argmax",
+    given_cot: str | None = None,
 ) -> list[dict]:
     """Greedy completions as [{id, text}] in sample order. Under torchrun each rank generates a shard.
 
+    given_cot: "short" or "long" writes each sample's reference CoT of that mode into the answer (teacher-forced,
+    up to and including `<trajectory>`), and the model writes only the waypoints. The text returned starts with
+    that prefix, so it scores like a generated answer. It measures the plan a model would write if its reasoning
+    were right: reasoning errors and number-writing errors apart.
+
     bf16: run the model under bfloat16 autocast (about 2x faster on CPUs with AMX; greedy choices can differ
     from fp32 where two tokens are nearly tied).
-    numbers: "median" writes each number token as the one nearest the median of the model's distribution over
-    number tokens (`vlm.sampler.median_number_tokens`), "argmax" as plain greedy. Measured on the tiny demo's
-    models (200 val samples, ST-P3 L2 Avg, argmax -> median): no-CoT 1.28 -> 1.20 m, short CoT 1.32 -> 1.25 m,
-    CoT + GRPO 1.39 -> 1.31 m."""
+    numbers: "argmax" is plain greedy (the paper's decoding); "median" writes each number token as the one nearest
+    the median of the model's distribution over number tokens (`vlm.sampler.median_number_tokens`). Measured on
+    the tiny demo's models (200 val samples, ST-P3 L2 Avg, argmax -> median): no-CoT 1.28 -> 1.20 m, short CoT
+    1.32 -> 1.25 m, CoT + GRPO 1.39 -> 1.31 m, but fast-and-slow 1.57 -> 1.71 m: x errors fell at every waypoint
+    and y errors doubled. Token by token, the median of a lateral offset's fraction is pulled from a peak at "00"
+    towards 50 hundredths, so it is not the default."""
     if numbers not in NUMBER_MODES:
         raise ValueError(f"numbers must be one of {list(NUMBER_MODES)} (got {numbers!r})")
+    if given_cot is not None and (given_cot not in GIVEN_COT or not cot):
+        raise ValueError(f"given_cot must be one of {list(GIVEN_COT)}, for a CoT model (got {given_cot!r})")
     rank, world = (env.rank, env.world_size) if env is not None else (0, 1)
     mine = list(range(rank, len(samples), world))
     images = ImageStore(image_size_of(model))
@@ -89,9 +107,14 @@ def generate_predictions(
         for lo in range(0, len(mine), batch_size):
             idx = mine[lo : lo + batch_size]
             prompts = [plan_prompt(samples[i], tok, model, images, cot, image_mode) for i in idx]
+            prefixes = [""] * len(idx)
+            if given_cot is not None:
+                prefixes = [given_cot_prefix(samples[i], given_cot) for i in idx]
+                for p, pre in zip(prompts, prefixes):
+                    p.input_ids = list(p.input_ids) + tok.encode(pre)
             comp = model.generate(model.prepare(prompts), 1, params)
-            for i, text in zip(idx, decode_completions(tok, comp)):
-                out[i] = text
+            for i, pre, text in zip(idx, prefixes, decode_completions(tok, comp)):
+                out[i] = pre + text
             bar.update(len(idx))
     bar.close()
     if world > 1:
@@ -114,7 +137,8 @@ def evaluate(
     limit: int = 0,
     cot: bool | None = None,
     bf16: bool = False,
-    numbers: str = "median",
+    numbers: str = "argmax",
+    given_cot: str | None = None,
 ) -> dict[str, dict]:
     """{variant: score dict} for variants in {'image', 'no_image'}; predictions and scores written under `out`."""
     samples = model_and_samples(model_dir, data, limit)
@@ -126,7 +150,7 @@ def evaluate(
         t0 = time.perf_counter()
         mode = "real" if variant == "image" else image_mode
         preds = generate_predictions(model, tok, samples, cot, mode, batch_size, max_new_tokens, env, f"eval {variant}",
-                                     bf16, numbers)
+                                     bf16, numbers, given_cot)
         reward_cfg = RewardConfig(require_think=cot)  # a no-CoT model's format is the trajectory alone
         results[variant] = score_predictions(samples, preds, protocol, collision, reward_cfg)
         results[variant]["seconds"] = time.perf_counter() - t0
@@ -170,14 +194,19 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--max-new-tokens", type=int, default=256)
     ap.add_argument("--limit", type=int, default=0, help="evaluate only the first N samples")
     ap.add_argument("--bf16", action="store_true", help="generate under bfloat16 autocast")
-    ap.add_argument("--numbers", choices=NUMBER_MODES, default="median",
-                    help="how greedy decoding writes number tokens: the median of the model's distribution over "
-                         "them (default; lower L2 than the mode) or plain argmax")
+    ap.add_argument("--numbers", choices=NUMBER_MODES, default="argmax",
+                    help="how greedy decoding writes number tokens: plain argmax (default), or the median of the "
+                         "model's distribution over number tokens (lower x errors, higher y errors; see "
+                         "generate_predictions)")
+    ap.add_argument("--given-cot", choices=GIVEN_COT,
+                    help="write each sample's reference CoT of this mode into the answer and let the model write only "
+                         "the waypoints: the plan it would make if its reasoning were right (CoT models only)")
     ap.add_argument("--json", action="store_true", help="print the scores as one JSON object on the last line")
     args = ap.parse_args(argv)
     variants = ["image", "no_image"] if args.both else (["no_image"] if args.no_image else ["image"])
     results = evaluate(args.model, args.data, args.out, variants, args.protocol, args.collision, args.image_mode,
-                       args.batch_size, args.max_new_tokens, args.limit, bf16=args.bf16, numbers=args.numbers)
+                       args.batch_size, args.max_new_tokens, args.limit, bf16=args.bf16, numbers=args.numbers,
+                       given_cot=args.given_cot)
     if not rank_zero():
         return 0
     for v in variants:
