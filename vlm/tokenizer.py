@@ -96,7 +96,7 @@ class Tokenizer:
         value, which orders the fractions correctly when they all have the same number of digits (the micro BPE
         writes two-decimal fractions as one token; Qwen2's tokenizer writes one digit per token)."""
         vals = torch.full((self.vocab_size,), float("nan"))
-        for token, i in self.tok.get_vocab(with_added_tokens=False).items():
+        for i in self.tok.get_vocab(with_added_tokens=False).values():
             text = self.tok.decode([i])
             digits = text[1:] if text.startswith(" ") else text
             if digits.isascii() and digits.isdigit():
