@@ -9,7 +9,9 @@ STAMP   := $(VENV)/.installed
 PRESET  ?= tiny
 RUNS    ?= runs/$(PRESET)
 NPROC   ?= 1
-PIPE    := $(PYTHON) -m drive_r1.pipeline --preset $(PRESET) --runs $(RUNS) --nproc $(NPROC)
+SET     ?=
+# SET="stage2_from=stage1 quantile=0.8" overrides keys of configs/$(PRESET)/pipeline.toml
+PIPE    := $(PYTHON) -m drive_r1.pipeline --preset $(PRESET) --runs $(RUNS) --nproc $(NPROC) $(foreach s,$(SET),--set $(s))
 
 .PHONY: setup test lint demo data train-sft train-grpo eval bench bench-setup clean
 
@@ -36,7 +38,8 @@ bench: bench-setup
 	$(PYTHON) -m bench.score
 	$(PYTHON) -m bench.grpo_step
 
-# The Drive-R1 pipeline on the built-in world (configs/$(PRESET)/). NPROC=2 runs each step under torchrun.
+# The Drive-R1 pipeline on the built-in world (configs/$(PRESET)/). NPROC=2 runs each step under torchrun;
+# SET="key=value ..." overrides pipeline.toml keys.
 data: setup
 	$(PIPE) data
 

@@ -1,13 +1,15 @@
 """The Drive-R1 pipeline on the built-in world, step by step: what `make data`, `make train-sft`,
 `make train-grpo`, `make eval` and `make demo` run.
 
-    python -m drive_r1.pipeline STEP [--preset tiny] [--runs runs/tiny] [--nproc N]
+    python -m drive_r1.pipeline STEP [--preset tiny] [--runs runs/tiny] [--nproc N] [--set key=value ...]
 
 STEP is one of data, train-sft, train-grpo, eval, demo (all of them, then the results table and pictures).
 Training steps resume from the checkpoints they find under RUNS; `--fresh` deletes RUNS first (`make demo` does).
 Every training and eval step is a `drive-r1` command run as a subprocess (under `torchrun --nproc_per_node N`
 when N > 1) with the preset's TOML config from `configs/PRESET/`, so each step can also be run by hand: the
-command lines are printed. Wall times per step go to RUNS/timings.json.
+command lines are printed. Wall times per step go to RUNS/timings.json, the resolved pipeline config to
+RUNS/pipeline.toml. `--set` overrides a pipeline.toml key (e.g. `--set stage2_from=stage1`); the step configs are
+changed by editing them or by running a step by hand.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from drive_r1.config import load_config
+from drive_r1.config import ConfigError, load_config, to_toml
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -54,13 +56,16 @@ class PipelineConfig:
 
 
 class Pipeline:
-    def __init__(self, preset: str, runs: Path, nproc: int) -> None:
+    def __init__(self, preset: str, runs: Path, nproc: int, overrides: list[str] = ()) -> None:
         self.preset, self.runs, self.nproc = preset, runs, nproc
         self.configs = REPO / "configs" / preset
         if not (self.configs / "pipeline.toml").is_file():
             known = sorted(p.name for p in (REPO / "configs").iterdir() if (p / "pipeline.toml").is_file())
             raise SystemExit(f"pipeline: no preset {preset!r} (configs/{preset}/pipeline.toml); known: {known}")
-        self.cfg = load_config(PipelineConfig, self.configs / "pipeline.toml")
+        try:
+            self.cfg = load_config(PipelineConfig, self.configs / "pipeline.toml", overrides)
+        except ConfigError as e:
+            raise SystemExit(f"pipeline: {e}") from None
         self.parallel = max(1, self.cfg.parallel)
         self.timings_path = runs / "timings.json"
         self.timings = json.loads(self.timings_path.read_text()) if self.timings_path.is_file() else {}
@@ -215,18 +220,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", help="run directory (default runs/PRESET)")
     ap.add_argument("--nproc", type=int, default=int(os.environ.get("NPROC", "1")),
                     help="processes per step (torchrun) for training and eval (default 1)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a key of configs/PRESET/pipeline.toml, e.g. --set stage2_from=stage1 (repeatable)")
     ap.add_argument("--fresh", action="store_true",
                     help="delete the run directory first; otherwise each training step resumes from the checkpoint "
                          "it finds there, so a finished step is not redone even if its config changed")
     args = ap.parse_args(argv)
     runs = Path(args.runs or f"runs/{args.preset}")
     if args.fresh and runs.exists():
-        if not (runs / "timings.json").is_file() and any(runs.iterdir()):
-            raise SystemExit(f"pipeline: --fresh refuses to delete {runs}: it holds files but no timings.json, so it "
-                             "does not look like a pipeline run directory")
+        marked = (runs / "timings.json").is_file() or (runs / "pipeline.toml").is_file()
+        if not marked and any(runs.iterdir()):
+            raise SystemExit(f"pipeline: --fresh refuses to delete {runs}: it holds files but no timings.json or "
+                             "pipeline.toml, so it does not look like a pipeline run directory")
         print(f"pipeline: --fresh: deleting {runs}", flush=True)
         shutil.rmtree(runs)
-    p = Pipeline(args.preset, runs, args.nproc)
+    p = Pipeline(args.preset, runs, args.nproc, args.overrides)
+    runs.mkdir(parents=True, exist_ok=True)
+    from data.schema import atomic_write_text
+
+    atomic_write_text(runs / "pipeline.toml", to_toml(p.cfg))
     t0 = time.perf_counter()
     if args.step in ("data", "demo"):
         p.data()

@@ -91,3 +91,39 @@ def test_fresh_deletes_only_a_pipeline_run_directory(tmp_path):
     stale.write_text("old")
     main(["data", "--preset", "micro", "--runs", str(runs), "--fresh"])
     assert not stale.exists() and (runs / "data" / "train.jsonl").is_file() and (runs / "timings.json").is_file()
+
+
+def test_paper_structure_runs_end_to_end(tmp_path):
+    # stage2_from = "stage1" (the paper): every planning row starts from stage-1, the no-CoT row is the probe.
+    import tomllib
+
+    runs = tmp_path / "paper"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "drive_r1.pipeline", "demo", "--preset", "micro", "--runs",
+                           str(runs), "--set", "stage2_from=stage1"], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert tomllib.loads((runs / "pipeline.toml").read_text())["stage2_from"] == "stage1"
+    assert not (runs / "probe").exists()
+    stage1 = str(runs / "stage1" / "model")
+    for name in ("nocot", "cot_short", "cot_long", "cot_mix"):
+        cfg = tomllib.loads((runs / name / "config.toml").read_text())
+        assert cfg["model"]["init"] == stage1, name
+        losses = [r["train/loss"] for r in _metrics(runs / name / "train" / "metrics.jsonl")]
+        assert all(math.isfinite(v) for v in losses) and losses[-1] < losses[0] - 0.1, (name, losses)
+    grpo = tomllib.loads((runs / "grpo" / "config.toml").read_text())
+    assert grpo["model"]["init"] == str(runs / "cot_mix" / "model")
+    assert len((runs / "stage2" / "train.jsonl").read_text().splitlines()) == 40  # every training scene
+    for name in MODELS:
+        scores = json.loads((runs / "eval" / name / "scores.json").read_text())
+        assert set(scores) == {"image", "no_image", "gap"} and scores["image"]["n"] == 8
+    assert "fast-and-slow + GRPO" in (runs / "results.md").read_text()
+
+
+def test_pipeline_set_rejects_a_bad_key_in_one_line(tmp_path):
+    from drive_r1.pipeline import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["data", "--preset", "micro", "--runs", str(tmp_path / "r"), "--set", "stage2_frm=stage1"])
+    msg = str(e.value)
+    assert "unknown key 'stage2_frm'" in msg and "\n" not in msg and not (tmp_path / "r").exists()
