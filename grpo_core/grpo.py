@@ -115,6 +115,16 @@ def _step_metrics(r: dict[str, float], cfg: GRPOConfig, reward_names: list[str])
     return m
 
 
+def frozen_shared_copy(module: torch.nn.Module) -> torch.nn.Module:
+    """A deep copy of `module` that shares its frozen parameters (requires_grad False) instead of copying them.
+
+    They never change during training, so the reference needs no second copy (a frozen 300 M-parameter InternViT is
+    0.6 GB in bf16), and a model can see that the two hold the same weights: the VLM then reuses the policy's ViT
+    features for the reference instead of encoding the images again."""
+    memo = {id(p): p for p in module.parameters() if not p.requires_grad}
+    return copy.deepcopy(module, memo)
+
+
 def grpo_train(
     policy: Any,
     prompts: Sequence[Any],
@@ -138,7 +148,7 @@ def grpo_train(
         policy.set_gradient_checkpointing(cfg.gradient_checkpointing)
     ref = None
     if cfg.beta != 0.0:
-        ref = ref_policy if ref_policy is not None else copy.deepcopy(policy)
+        ref = ref_policy if ref_policy is not None else frozen_shared_copy(policy)
         ref.requires_grad_(False).eval()
     params = trainable_params(policy)
     optimizer = build_optimizer(policy, cfg)

@@ -270,7 +270,30 @@ def test_a_second_model_scores_a_context_with_its_own_vit(setup):
     torch.testing.assert_close(h_ref_shared, h_ref_own)
     assert (h_ref_shared[0] - h_policy[0]).abs().max() > 1e-3  # the first prompt has images: they differ
     torch.testing.assert_close(h_ref_shared[1], h_policy[1])  # the second has none: same weights otherwise
-    assert all(a is b for a, b in zip(ctx.vit_features, ctx.features_of(model)))  # the policy kept its own
+    assert all(a is b for a, b in zip(ctx.vit_features, ctx.features_of(model.vision_key())))  # the policy's own
+
+
+def test_a_reference_sharing_the_frozen_vit_reuses_the_policys_features(setup):
+    from grpo_core.grpo import frozen_shared_copy
+
+    model, tok, prompts = setup
+    model.vision_model.requires_grad_(False)
+    try:
+        ref = frozen_shared_copy(model)
+        assert ref.vision_model.embeddings.patch_embedding.weight is model.vision_model.embeddings.patch_embedding.weight
+        assert ref.language_model.lm_head.weight is not model.language_model.lm_head.weight  # trainable: copied
+        assert ref.vision_key() == model.vision_key()
+        ctx = model.prepare(prompts)  # frozen: encoded here, once
+        cached = list(ctx.vit_features)
+        comp = torch.full((3, 4), 33)
+        mask = torch.ones(3, 4, dtype=torch.bool)
+        with torch.no_grad():
+            h_shared = ref.completion_hidden(ctx, torch.arange(3), comp, mask)
+            h_own = ref.completion_hidden(ref.prepare(prompts), torch.arange(3), comp, mask)
+        torch.testing.assert_close(h_shared, h_own)
+        assert not ctx.other_features and all(a is b for a, b in zip(cached, ctx.vit_features))  # no second ViT pass
+    finally:
+        model.vision_model.requires_grad_(True)
 
 
 def test_trainable_vision_and_gradient_checkpointing_give_same_grads(setup):

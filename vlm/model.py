@@ -134,19 +134,20 @@ class VLMContext:
     vit_features: list[torch.Tensor | None]  # per prompt [n_images, tokens, 4C] (before mlp1), no grad; None until
     # first needed when the ViT trains (training recomputes them with grad, so an eager no-grad pass would be wasted)
     lengths: torch.Tensor  # [P] long
-    # `vit_features` belong to the model that prepared the context (the first to use it when built by hand). Any
-    # other model that scores the same prompts (GRPO's reference) keeps its own features here, keyed by id(model):
-    # once the policy's ViT has trained, the two encoders no longer agree.
+    # `vit_features` belong to the vision encoder that prepared the context (the first to use it, when built by
+    # hand). Another model that scores the same prompts (GRPO's reference) keeps its own features here, keyed by its
+    # encoder's weight storage: once a trainable ViT has moved the two no longer agree. A reference that shares the
+    # frozen encoder's weights (`grpo_core.grpo.frozen_shared_copy`) has the same key and reuses the features.
     owner: int | None = None
     other_features: dict[int, list[torch.Tensor | None]] = field(default_factory=dict)
 
-    def features_of(self, model: nn.Module) -> list[torch.Tensor | None]:
-        """The per-prompt ViT feature cache of `model`."""
+    def features_of(self, key: int) -> list[torch.Tensor | None]:
+        """The per-prompt ViT feature cache of the encoder with this key (`VLM.vision_key`)."""
         if self.owner is None:
-            self.owner = id(model)
-        if id(model) == self.owner:
+            self.owner = key
+        if key == self.owner:
             return self.vit_features
-        return self.other_features.setdefault(id(model), [None] * len(self.input_ids))
+        return self.other_features.setdefault(key, [None] * len(self.input_ids))
 
 
 class VLM(nn.Module):
@@ -227,10 +228,17 @@ class VLM(nn.Module):
         ids = [torch.as_tensor(p.input_ids, dtype=torch.long, device=dev) for p in prompts]
         pix = [None if p.pixel_values is None else p.pixel_values.to(dev) for p in prompts]
         ctx = VLMContext(ids, pix, [None] * len(prompts), torch.tensor([len(x) for x in ids], dtype=torch.long,
-                                                                         device=dev), owner=id(self))
+                                                                         device=dev), owner=self.vision_key())
         if self.vision_frozen():
             self._encode_missing(ctx, range(len(prompts)))
         return ctx
+
+    def vision_key(self) -> int | None:
+        """Identifies this model's vision weights: equal for two models whose encoders share the storage of every
+        weight (None for a text-only model)."""
+        if self.vision_model is None:
+            return None
+        return hash(tuple(p.data_ptr() for p in self.vision_model.parameters()))
 
     @staticmethod
     def _has_images(ctx: VLMContext, i: int) -> bool:
@@ -239,7 +247,7 @@ class VLM(nn.Module):
     def _encode_missing(self, ctx: VLMContext, index) -> list[torch.Tensor | None]:
         """No-grad ViT features, from this model's encoder, for the prompts in `index` that have images but none
         cached for this model yet: one batch. Returns this model's cache."""
-        cache = ctx.features_of(self)
+        cache = ctx.features_of(self.vision_key())
         todo = [i for i in index if self._has_images(ctx, i) and cache[i] is None]
         if todo:
             with torch.no_grad():
