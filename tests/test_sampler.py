@@ -202,11 +202,12 @@ def test_greedy_with_number_values_changes_only_number_tokens(setup):
     med = model.generate(ctx, 1, SamplingParams(max_new_tokens=12, greedy=True, number_values=values))
     # Up to the first step where the median rule picks another token, the two runs agree token for token, and
     # that first differing token is a number token in both runs.
+    differs = (plain.ids != med.ids).any(-1)
+    assert bool(differs.any())  # the rule fired somewhere, so the check below is not empty
     diff = (plain.ids != med.ids).float().argmax(-1)
     for row, t in enumerate(diff.tolist()):
-        if bool((plain.ids[row] == med.ids[row]).all()):
-            continue
-        assert plain.ids[row, t] % 2 == 0 and med.ids[row, t] % 2 == 0
+        if bool(differs[row]):
+            assert plain.ids[row, t] % 2 == 0 and med.ids[row, t] % 2 == 0
 
 
 def test_completion_hidden_grad_and_frozen_vision(setup):

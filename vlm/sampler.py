@@ -110,7 +110,9 @@ def median_number_tokens(
     logits: torch.Tensor, argmax: torch.Tensor, num_ids: torch.Tensor, num_vals: torch.Tensor, keep: float = 0.05
 ) -> torch.Tensor:
     """Regression-aware greedy choice for number tokens (the median form of Lukasik et al., 2024, "Regression-aware
-    inference with LLMs"): under an L1/L2 metric the median of the model's distribution beats its mode.
+    inference with LLMs"): under an L1 loss the median of the model's distribution is the best point estimate, if
+    the distribution is calibrated. Here it is applied token by token, which helps x and hurts y on the tiny demo's
+    models (see `drive_r1.recipes.evaluate.generate_predictions`).
 
     logits [B, V]; argmax [B] long (the plain greedy choice); num_ids [N] long, the number tokens sorted by value;
     num_vals [N] float, their values (ascending). A row whose argmax is a number token and whose mass on number
