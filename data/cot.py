@@ -8,6 +8,7 @@ was read. Phrasings are drawn with the caller's seeded generator, so a seed fixe
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import numpy as np
@@ -58,35 +59,82 @@ def _pick(rng: np.random.Generator, options: list[str]) -> str:
     return options[int(rng.integers(len(options)))]
 
 
+# The cue sentence's grammar: family -> its phrasings. `_cue_sentence` draws from it and `parse_decision` reads it
+# back, so a generated CoT can be checked against the reference one for naming the same cue (`same_cue`).
+CUE_TEMPLATES: dict[str, list[str]] = {
+    "light": ["the light ahead is {state}", "the traffic light shows {state}", "a {state} light is ahead"],
+    "turn": ["the light is {state} for my {command} turn"],
+    "pedestrian": ["a pedestrian is crossing {side}", "a pedestrian is in the road {side}"],
+    "pedestrian_leaving": ["a pedestrian ahead is leaving my path"],
+    "pedestrian_clear": ["a pedestrian {side} is clear of my path"],
+    "blocked": ["a stopped {category} blocks my lane", "my lane is blocked by a stopped {category}"],
+    "lead_brake": ["the {category} ahead is braking", "the {category} ahead shows brake lights"],
+    "lead_follow": ["a {category} is ahead in my lane", "I am following a {category}"],
+    "curve": ["the road bends {bend} ahead", "a {bend} bend is ahead"],
+    "command_change": ["the {command} lane is free for the requested change"],
+    "free": ["the road ahead is clear", "nothing blocks my lane"],
+}
+LIGHT_CUES = ("red_light", "red_wait", "yellow_stop", "yellow_go", "green_light", "green_start", "turn")
+
+
+def _say(family: str, rng: np.random.Generator, **slots: str) -> str:
+    options = CUE_TEMPLATES[family]
+    text = options[0] if len(options) == 1 else _pick(rng, options)
+    return text.format(**slots)
+
+
 def _cue_sentence(f: dict[str, Any], rng: np.random.Generator) -> str:
-    """The decisive visual fact, stated plainly."""
+    """The decisive visual fact, stated plainly (a phrasing of CUE_TEMPLATES)."""
     cue, light, ped, lead, blk = f["cue"], f["light"], f["pedestrian"], f["lead"], f["blocked"]
-    if light is not None and cue in ("red_light", "red_wait", "yellow_stop", "yellow_go", "green_light",
-                                     "green_start", "turn"):
+    if light is not None and cue in LIGHT_CUES:
         if cue == "turn":
-            return f"the light is {light['state']} for my {f['command'].lower()} turn"
-        return _pick(rng, ["the light ahead is {c}", "the traffic light shows {c}", "a {c} light is ahead"]).format(
-            c=light["state"])
+            return _say("turn", rng, state=light["state"], command=f["command"].lower())
+        return _say("light", rng, state=light["state"])
     if cue == "pedestrian" and ped is not None:
-        return _pick(rng, ["a pedestrian is crossing {side}", "a pedestrian is in the road {side}"]).format(
-            side=ped["side"])
+        return _say("pedestrian", rng, side=ped["side"])
     if cue == "pedestrian_clear" and ped is not None:
         if ped["side"] == "in the ego lane":
-            return "a pedestrian ahead is leaving my path"
-        return f"a pedestrian {ped['side']} is clear of my path"
+            return _say("pedestrian_leaving", rng)
+        return _say("pedestrian_clear", rng, side=ped["side"])
     if cue.startswith("blocked") and blk is not None:
-        cat = blk["category"].replace("_", " ")
-        return _pick(rng, ["a stopped {c} blocks my lane", "my lane is blocked by a stopped {c}"]).format(c=cat)
+        return _say("blocked", rng, category=blk["category"].replace("_", " "))
     if cue == "lead_brake" and lead is not None:
-        return _pick(rng, ["the {c} ahead is braking", "the {c} ahead shows brake lights"]).format(
-            c=lead["category"])
+        return _say("lead_brake", rng, category=lead["category"])
     if cue == "lead_follow" and lead is not None:
-        return _pick(rng, ["a {c} is ahead in my lane", "I am following a {c}"]).format(c=lead["category"])
+        return _say("lead_follow", rng, category=lead["category"])
     if cue == "curve":
-        return _pick(rng, ["the road bends {b} ahead", "a {b} bend is ahead"]).format(b=f["bend"])
+        return _say("curve", rng, bend=f["bend"])
     if cue == "command_change":
-        return f"the {f['command'].lower()} lane is free for the requested change"
-    return _pick(rng, ["the road ahead is clear", "nothing blocks my lane"])
+        return _say("command_change", rng, command=f["command"].lower())
+    return _say("free", rng)
+
+
+def _template_regex(template: str) -> re.Pattern:
+    parts = re.split(r"\{(\w+)\}", template)  # literal, slot, literal, slot, ...
+    rx = "".join(re.escape(p) if k % 2 == 0 else f"(?P<{p}>.+?)" for k, p in enumerate(parts))
+    return re.compile(rx + r"\Z", re.IGNORECASE)
+
+
+_CUE_REGEXES = [(fam, _template_regex(t)) for fam, ts in CUE_TEMPLATES.items() for t in ts]
+_DECISION = re.compile(r"(?:Ego decision:\s*)?(?P<cue>[^.<>]+?), so I (?P<act>[^.<>]+?)\.")
+
+
+def parse_decision(text: str) -> tuple[tuple[str, ...], str] | None:
+    """((cue family, slot values...), action phrase) of a CoT's decision sentence, or None if it has none.
+
+    The decision sentence is the long CoT's "Ego decision: ..." sentence if there is one, else the first sentence
+    of the form "<cue>, so I <action>." (the short CoT). Phrasings of one family read the same: "the light ahead
+    is red" and "a red light is ahead" both give ("light", "red")."""
+    k = text.rfind(LONG_LABELS[-1])
+    m = _DECISION.search(text, k if k >= 0 else 0)
+    if m is None:
+        return None
+    clause = m.group("cue").strip()
+    for fam, rx in _CUE_REGEXES:
+        hit = rx.fullmatch(clause)
+        if hit is not None:
+            return (fam, *(v.lower() for v in hit.groupdict().values())), m.group("act").strip()
+    return ("unparsed", clause.lower()), m.group("act").strip()
 
 
 def _decision_phrase(f: dict[str, Any]) -> str:

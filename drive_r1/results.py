@@ -2,7 +2,8 @@
 
 Rows: constant-velocity extrapolation; the history-only model (the no-CoT model with its images removed); no-CoT
 SFT; RP-CoT SFT with long CoT only, short CoT only, and fast-and-slow; and fast-and-slow + GRPO. Every model row
-also shows its L2 Avg without images and the visual-grounding gap (no-image minus image).
+also shows its L2 Avg without images and the visual-grounding gap (no-image minus image); every CoT row how often
+its decision sentence names the reference's cue (`drive_r1.recipes.evaluate.reasoning_accuracy`).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ def _row(name: str, r: dict, no_image: dict | None) -> str:
     else:
         cells += ["–", "–"]
     cells += [str(r["parse_failures"]), _f(r["rewards"].get("total"), 3) if "total" in r["rewards"] else "–"]
+    cells.append(f"{100 * r['reasoning']['cue']:.0f}%" if "reasoning" in r else "–")
     return "| " + " | ".join(cells) + " |"
 
 
@@ -46,9 +48,9 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
         samples = samples[:limit]
     cv = score_predictions(samples, {s.id: constant_velocity(s) for s in samples})
     head = ("| method | L2 1s | L2 2s | L2 3s | L2 Avg | Col 1s | Col 2s | Col 3s | Col Avg | L2 Avg no-image "
-            "| grounding gap | parse fail | reward |")
+            "| grounding gap | parse fail | reward | cue named |")
     lines = [f"ST-P3 protocol, {len(samples)} val samples; L2 in m, collision in %.", "", head,
-             "|" + "---|" * 13, _row("constant velocity", cv, None)]
+             "|" + "---|" * 14, _row("constant velocity", cv, None)]
     for name, model, variant in ROWS:
         path = runs / "eval" / model / "scores.json"
         if not path.is_file():

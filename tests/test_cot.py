@@ -109,3 +109,64 @@ def test_phrasings_vary_but_a_seed_fixes_them(items):
     b = (long_cot(f, np.random.default_rng(5)), short_cot(f, np.random.default_rng(5)),
          qa_pairs(f, np.random.default_rng(5)))
     assert a == b
+
+
+def test_parse_decision_reads_the_cue_back_from_either_cot(items):
+    from data.cot import parse_decision
+
+    family = {"red_light": "light", "red_wait": "light", "yellow_stop": "light", "yellow_go": "light",
+              "green_light": "light", "green_start": "light", "turn": "turn", "pedestrian": "pedestrian",
+              "blocked_change": "blocked", "blocked_stop": "blocked", "lead_brake": "lead_brake",
+              "lead_follow": "lead_follow", "curve": "curve", "command_change": "command_change", "free": "free"}
+    for it in items:
+        short, long_ = (parse_decision(it.sample.cot[m]) for m in ("short", "long"))
+        assert short is not None and short == long_, it.sample.cot
+        cue = it.facts["cue"]
+        if cue == "pedestrian_clear":
+            assert short[0][0] in ("pedestrian_clear", "pedestrian_leaving")
+        else:
+            assert short[0][0] == family[cue], (cue, short)
+        if cue.endswith("light") or cue in ("red_wait", "green_start", "yellow_stop", "yellow_go"):
+            assert short[0][1] == it.facts["light"]["state"]
+
+
+def test_parse_decision_by_hand():
+    from data.cot import parse_decision
+
+    red = (("light", "red"), "slow to a stop")
+    assert parse_decision("The light ahead is red, so I slow to a stop. Meta: ...") == red
+    assert parse_decision("<think>A red light is ahead, so I slow to a stop.</think><trajectory>") == red
+    assert parse_decision("The traffic light shows green, so I keep speed and hold my lane.") == (
+        ("light", "green"), "keep speed and hold my lane")
+    # the long CoT: its knowledge sentence may name another cue; the Ego decision sentence is the one read
+    long_ = ("Traffic knowledge: A red light means stopping before the stop line. Element recognition: I see a "
+             "car ahead. Ego decision: The truck ahead is braking, so I slow down and hold my lane.")
+    assert parse_decision(long_) == (("lead_brake", "truck"), "slow down and hold my lane")
+    assert parse_decision("I am following a bus, so I keep speed and hold my lane.")[0] == ("lead_follow", "bus")
+    assert parse_decision("Purple dragons fly, so I keep speed.") == (("unparsed", "purple dragons fly"), "keep speed")
+    assert parse_decision("<trajectory>[(1.00, 0.00)]</trajectory>") is None
+    assert parse_decision("") is None
+
+
+def test_reasoning_accuracy_by_hand():
+    from data.schema import PlanningSample
+    from drive_r1.recipes.evaluate import reasoning_accuracy
+
+    def sample(i, short):
+        return PlanningSample(id=f"s{i}", scene="x", images=[], ego_history=[[0.0, 0.0]] * 4,
+                              ego_status={"speed": 1.0}, command="FORWARD", future=[[0.0, 0.0]] * 6,
+                              future_mask=[1] * 6, meta_action={}, cot={"short": short, "long": ""})
+
+    samples = [sample(0, "The light ahead is red, so I slow to a stop."),
+               sample(1, "A car is ahead in my lane, so I keep speed and hold my lane."),
+               sample(2, "The road bends left ahead, so I keep speed and follow the bend."),
+               sample(3, "The road ahead is clear, so I keep speed and hold my lane."),
+               sample(4, "")]  # no reference decision: not counted
+    preds = [{"id": "s0", "text": "<think>A red light is ahead, so I slow to a stop.</think>"},  # right, reworded
+             {"id": "s1", "text": "<think>A truck is ahead in my lane, so I keep speed and hold my lane.</think>"},
+             {"id": "s2", "text": "<think>A left bend is ahead, so I slow down and follow the bend.</think>"},
+             # s3 has no prediction
+             {"id": "s4", "text": "<think>The road ahead is clear, so I keep speed.</think>"}]
+    r = reasoning_accuracy(samples, preds)
+    assert r == {"n": 4, "cue": 2 / 4, "decision": 1 / 4}
+    assert reasoning_accuracy(samples[4:], preds) is None

@@ -19,6 +19,7 @@ import tomllib
 import torch
 from tqdm import tqdm
 
+from data.cot import parse_decision
 from data.schema import PlanningSample, write_jsonl
 from data.text import TRAJ_OPEN, format_target
 from drive_r1.recipes.common import (
@@ -153,6 +154,9 @@ def evaluate(
                                      bf16, numbers, given_cot)
         reward_cfg = RewardConfig(require_think=cot)  # a no-CoT model's format is the trajectory alone
         results[variant] = score_predictions(samples, preds, protocol, collision, reward_cfg)
+        reasoning = reasoning_accuracy(samples, preds) if cot else None
+        if reasoning is not None:
+            results[variant]["reasoning"] = reasoning
         results[variant]["seconds"] = time.perf_counter() - t0
         if out and env.is_main:
             write_jsonl(Path(out) / f"predictions_{variant}.jsonl", preds)
@@ -163,6 +167,28 @@ def evaluate(
     barrier(env, "eval end")  # no rank tears the process group down while another still uses it
     shutdown()
     return results
+
+
+def reasoning_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict]) -> dict | None:
+    """How often a CoT's decision sentence names the reference's cue, and also its action.
+
+    {n, cue, decision}: n counts the samples whose reference CoT has a decision sentence in the built-in world's
+    grammar (`data.cot.parse_decision`); cue is the share of those whose prediction names the same cue with the same
+    facts ("the light ahead is red" and "a red light is ahead" are the same cue), decision the share that also
+    names the same action ("slow to a stop"). None when no reference parses (DriveLM text, say). It tells reasoning
+    errors from planning errors: a plan from the wrong cue is wrong for a reason L2 does not show."""
+    text = {p["id"]: p["text"] for p in preds}
+    n = cue = decision = 0
+    for s in samples:
+        ref = parse_decision(s.cot.get("short") or s.cot.get("long") or "")
+        if ref is None or ref[0][0] == "unparsed":
+            continue
+        n += 1
+        got = parse_decision(text.get(s.id, ""))
+        if got is not None and got[0] == ref[0]:
+            cue += 1
+            decision += got[1] == ref[1]
+    return None if n == 0 else {"n": n, "cue": cue / n, "decision": decision / n}
 
 
 def grounding_gap(with_image: dict, without: dict) -> dict[str, float | None]:
@@ -213,6 +239,9 @@ def main(argv: list[str]) -> int:
         r = results[v]
         print(f"\n{v} ({r['n']} samples, {r['parse_failures']} parse failures, {args.protocol}):")
         print(markdown_table(r, args.collision))
+        if "reasoning" in r:
+            print(f"reasoning ({r['reasoning']['n']} samples): the CoT names the reference's cue in "
+                  f"{100 * r['reasoning']['cue']:.1f}%, its cue and action in {100 * r['reasoning']['decision']:.1f}%")
     if "gap" in results:
         gap = results["gap"]
         print(f"\nvisual-grounding gap (no-image minus image): L2 avg {_signed(gap['l2_avg'])} m, "
