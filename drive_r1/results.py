@@ -29,6 +29,10 @@ def _f(v: float | None, digits: int = 2) -> str:
     return "–" if v is None else f"{v:.{digits}f}"
 
 
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{100 * v:.1f}%"
+
+
 def _row(name: str, r: dict, no_image: dict | None) -> str:
     l2, col = r["l2"], r["collision"]
     cells = [name] + [_f(l2[k]) for k in ("1s", "2s", "3s", "avg")] + [_f(col[k]) for k in ("1s", "2s", "3s", "avg")]
@@ -64,8 +68,9 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
         lines += ["", f"Stage-1 model, val domain QA ({q['n_pairs']} pairs): exact answers "
                       f"{100 * q['accuracy_image']:.1f}% with the images, {100 * q['accuracy_blank']:.1f}% with blank "
                       f"images; answer NLL {q['nll_image']:.3f} vs {q['nll_blank']:.3f} nats/token.", "",
-                  "| QA domain | exact, images | exact, blank |", "|---|---|---|"]
-        lines += [f"| {d} | {100 * r['image']:.1f}% | {100 * r['blank']:.1f}% |" for d, r in q["by_domain"].items()]
+                  "| QA domain | exact, images | exact, blank | always the most common answer |", "|---|---|---|---|"]
+        lines += [f"| {d} | {100 * r['image']:.1f}% | {100 * r['blank']:.1f}% | "
+                  f"{_pct(r.get('always_mode'))} |" for d, r in q["by_domain"].items()]
     if timings:
         lines += ["", "| step | wall time (s) |", "|---|---|"] + [f"| {k} | {v:.0f} |" for k, v in timings.items()]
     return "\n".join(lines)

@@ -170,3 +170,22 @@ def test_reasoning_accuracy_by_hand():
     r = reasoning_accuracy(samples, preds)
     assert r == {"n": 4, "cue": 2 / 4, "decision": 1 / 4}
     assert reasoning_accuracy(samples[4:], preds) is None
+
+
+def test_always_mode_by_hand():
+    from data.schema import PlanningSample
+    from drive_r1.recipes.qa_probe import always_mode
+
+    def sample(pairs):
+        return PlanningSample(id="s", scene="x", images=[], ego_history=[[0.0, 0.0]] * 4, ego_status={"speed": 1.0},
+                              command="FORWARD", future=[[0.0, 0.0]] * 6, future_mask=[1] * 6, meta_action={},
+                              qa=[{"domain": d, "q": q, "a": a} for d, q, a in pairs])
+
+    light, bend = ("element recognition", "Light?"), ("traffic graph", "Bend?")
+    samples = [sample([(*light, "It is red."), (*bend, "It runs straight.")]),
+               sample([(*light, "It is red."), (*bend, "It runs  straight.")]),  # the same answer, spaced apart
+               sample([(*light, "There is no traffic light ahead."), (*bend, "It bends to the left.")]),
+               sample([(*light, "It is green.")])]
+    by_domain, by_q = always_mode(samples)
+    assert by_q == {"Bend?": (3, 2 / 3), "Light?": (4, 2 / 4)}
+    assert by_domain == {"element recognition": 2 / 4, "traffic graph": 2 / 3}

@@ -48,6 +48,11 @@ def test_every_artefact_exists(demo_run):
     assert qa["n_pairs"] > 0 and math.isfinite(qa["nll_image"]) and math.isfinite(qa["nll_blank"])
     assert 0.0 <= qa["accuracy_image"] <= 1.0 and set(qa["by_domain"]) <= {
         "element recognition", "traffic knowledge", "traffic graph", "target attributes", "ego decision"}
+    assert all(0.0 < r["always_mode"] <= 1.0 for r in qa["by_domain"].values())
+    assert sum(r["n"] for r in qa["by_question"].values()) == qa["n_pairs"]
+    for name in ("cot_long", "cot_short", "cot_mix", "grpo"):  # every CoT row reports its reasoning accuracy
+        r = json.loads((runs / "eval" / name / "scores.json").read_text())["image"]["reasoning"]
+        assert r["n"] == 8 and 0.0 <= r["decision"] <= r["cue"] <= 1.0
     results = (runs / "results.md").read_text()
     assert "constant velocity" in results and "fast-and-slow + GRPO" in results
     assert (runs / "pictures" / "grpo_curves.png").stat().st_size > 1000

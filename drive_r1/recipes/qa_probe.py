@@ -3,15 +3,19 @@
 The val set's domain QA can only be answered from the images. Each sample's questions are asked together, as in
 stage-1 training, once with the real images and once with blank ones, and two things are scored:
   * the teacher-forced NLL of the answer turn (nats per token);
-  * greedy answers: the fraction that equal the reference exactly, overall and per domain (element recognition,
-    traffic graph, ...); the blank-image score is what the question text alone gives.
-A model that reads the images answers clearly better with them.
+  * greedy answers: the fraction that equal the reference exactly, overall, per domain (element recognition,
+    traffic graph, ...) and per question text.
+Each is set beside the rate of always giving the question's most common val answer (`always_mode`). That is the
+bar a model that reads the images must clear: stage-1 never sees blank images, so its blank-image score can fall
+far below it and make a model that only learnt the answer prior look as if it reads. Measured on the tiny demo's
+stage-1 model (200 val scenes): the light question 78 % (always-mode 62 %, blank 15 %), but the pedestrian, lead
+vehicle, brake-light, blocked-lane and bend questions at or below their always-mode rates.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections import defaultdict
+from collections import Counter, defaultdict
 
 import torch
 from tqdm import tqdm
@@ -40,7 +44,8 @@ def _norm(text: str | None) -> str:
 
 def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_new_tokens: int = 160,
               progress: bool = True) -> dict:
-    """{nll, accuracy, by_domain: {domain: accuracy}, n_pairs} over every QA pair of `samples`."""
+    """{nll, accuracy, by_domain: {domain: accuracy}, by_question: {question: accuracy}, n_pairs} over every QA pair
+    of `samples`."""
     samples = [s for s in samples if s.qa]
     images = ImageStore(image_size_of(model))
     n_img = model.cfg.image_tokens_per_image
@@ -48,6 +53,7 @@ def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_ne
     params = SamplingParams(max_new_tokens=max_new_tokens, greedy=True, stop_token_ids=(tok.token_id(IM_END),))
     nll, tokens = 0.0, 0
     right: dict[str, list[int]] = defaultdict(list)
+    by_q: dict[str, list[int]] = defaultdict(list)
     model.eval()
     bar = tqdm(total=len(samples), desc=f"eval-qa {image_mode}", unit="sample", disable=not progress)
     with torch.no_grad():
@@ -64,11 +70,31 @@ def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_ne
             for s, text in zip(chunk, texts):
                 for qa, got in zip(s.qa, split_qa_answers(text, len(s.qa))):
                     right[qa["domain"]].append(int(_norm(got) == _norm(qa["a"])))
+                    by_q[qa["q"]].append(right[qa["domain"]][-1])
             bar.update(len(chunk))
     bar.close()
     every = [x for v in right.values() for x in v]
     return {"n_pairs": len(every), "nll": nll / max(tokens, 1), "accuracy": sum(every) / max(len(every), 1),
-            "by_domain": {d: sum(v) / len(v) for d, v in sorted(right.items())}}
+            "by_domain": {d: sum(v) / len(v) for d, v in sorted(right.items())},
+            "by_question": {q: sum(v) / len(v) for q, v in sorted(by_q.items())}}
+
+
+def always_mode(samples) -> tuple[dict[str, float], dict[str, tuple[int, float]]]:
+    """The exact-answer rate of a model that always gives each question's most common answer in `samples`.
+
+    ({domain: rate}, {question: (n, rate)}): a question is its exact text, so each phrasing has its own mode. A
+    model that ignores the images can reach this rate; only answers above it show that the model looks."""
+    answers: dict[str, list[str]] = defaultdict(list)
+    domain_of: dict[str, str] = {}
+    for s in samples:
+        for qa in s.qa:
+            answers[qa["q"]].append(_norm(qa["a"]))
+            domain_of[qa["q"]] = qa["domain"]
+    per_q = {q: (len(a), Counter(a).most_common(1)[0][1] / len(a)) for q, a in sorted(answers.items())}
+    hits: dict[str, list[float]] = defaultdict(list)
+    for q, (n, rate) in per_q.items():
+        hits[domain_of[q]] += [rate] * n
+    return {d: sum(v) / len(v) for d, v in sorted(hits.items())}, per_q
 
 
 def main(argv: list[str]) -> int:
@@ -83,15 +109,21 @@ def main(argv: list[str]) -> int:
     model, tok = load_pretrained(args.model)
     image = qa_scores(model, tok, samples, "real", progress=not args.no_progress)
     blank = qa_scores(model, tok, samples, "blank", progress=not args.no_progress)
+    mode_domain, mode_q = always_mode([s for s in samples if s.qa])
     result = {"n_pairs": image["n_pairs"], "nll_image": image["nll"], "nll_blank": blank["nll"],
               "accuracy_image": image["accuracy"], "accuracy_blank": blank["accuracy"],
-              "by_domain": {d: {"image": a, "blank": blank["by_domain"].get(d, 0.0)}
-                            for d, a in image["by_domain"].items()}}
+              "by_domain": {d: {"image": a, "blank": blank["by_domain"].get(d, 0.0), "always_mode": mode_domain[d]}
+                            for d, a in image["by_domain"].items()},
+              "by_question": {q: {"n": mode_q[q][0], "image": a, "blank": blank["by_question"].get(q, 0.0),
+                                  "always_mode": mode_q[q][1]} for q, a in image["by_question"].items()}}
     if args.out:
         write_json(args.out, result)
     print(f"stage-1 QA over {result['n_pairs']} val pairs: exact answers {100 * result['accuracy_image']:.1f}% with "
           f"the images, {100 * result['accuracy_blank']:.1f}% with blank images; answer NLL "
           f"{result['nll_image']:.3f} vs {result['nll_blank']:.3f} nats/token")
+    print("exact answers with the images / blank images / always the most common answer:")
     for d, r in result["by_domain"].items():
-        print(f"  {d}: {100 * r['image']:.1f}% vs {100 * r['blank']:.1f}%")
+        print(f"  {d}: {100 * r['image']:.1f}% / {100 * r['blank']:.1f}% / {100 * r['always_mode']:.1f}%")
+    for q, r in result["by_question"].items():
+        print(f"    {q} (n={r['n']}): {100 * r['image']:.1f}% / {100 * r['blank']:.1f}% / {100 * r['always_mode']:.1f}%")
     return 0
