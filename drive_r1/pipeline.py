@@ -44,6 +44,9 @@ class PipelineConfig:
     stage2_from: str = "probe"  # "stage1": every planning row starts from the stage-1 model, as in the paper (the
     # no-CoT row is the probe itself); "probe": the rows continue the no-CoT probe (more steps on numbers, but the
     # probe forgets what stage-1 taught about the images)
+    vision_pretrain: bool = False  # stage 0 before stage-1 (not in the paper, which starts from pretrained
+    # InternVL2): the fresh ViT learns the perception answers through per-token detectors (stage0_vision.toml);
+    # stage-1 and every later step then keep the ViT frozen
     quantile: float = 0.5  # fast-and-slow: scenes whose no-CoT error is above this quantile get long CoT
     baselines: bool = True  # also train the long-only and short-only CoT models (the table's RP-CoT rows)
     eval_limit: int = 0  # evaluate on the first N val samples (0 = all)
@@ -111,8 +114,15 @@ class Pipeline:
 
             atomic_write_text(self.timings_path, json.dumps(self.timings, indent=2) + "\n")
 
+    @property
+    def frozen(self) -> list[str]:
+        """With vision_pretrain, every SFT step after stage 0 keeps its ViT fixed (GRPO configs freeze it anyway)."""
+        return ["model.freeze_vision=true"] if self.cfg.vision_pretrain else []
+
     def _train_args(self, name: str, kind: str, config: str, sets: list[str]) -> tuple[str, list[str]]:
         args = ["train", kind, "--config", str(self.configs / config), "--set", f"out={self.runs / name}"]
+        if kind == "sft" and name != "stage0":
+            sets = list(sets) + self.frozen
         for s in sets:
             args += ["--set", s]
         return name, args
@@ -145,7 +155,12 @@ class Pipeline:
         if self.cfg.stage2_from not in ("stage1", "probe"):
             raise SystemExit(f"pipeline: stage2_from = {self.cfg.stage2_from!r}; choose 'stage1' or 'probe'")
         train = self.data_dir / "train.jsonl"
-        self._train("stage1", "sft", "stage1_qa.toml", [f"data.train={train}"])
+        stage1 = [f"data.train={train}"]
+        if self.cfg.vision_pretrain:
+            self._train("stage0", "sft", "stage0_vision.toml", [f"data.train={train}",
+                                                                 f"data.val={self.data_dir / 'val.jsonl'}"])
+            stage1 += [f"model.init={self.model('stage0')}"]
+        self._train("stage1", "sft", "stage1_qa.toml", stage1)
         paper = self.cfg.stage2_from == "stage1"
         init = f"model.init={self.model('stage1')}"
         probe = self._train_args("nocot" if paper else "probe", "sft", "nocot.toml", [f"data.train={train}", init])

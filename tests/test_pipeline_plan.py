@@ -8,9 +8,9 @@ import pytest
 from drive_r1.pipeline import Pipeline
 
 
-def _plan(tmp_path, stage2_from: str, baselines: bool = True) -> list[list[tuple[str, dict]]]:
+def _plan(tmp_path, stage2_from: str, baselines: bool = True, vision: bool = False) -> list[list[tuple[str, dict]]]:
     p = Pipeline("micro", tmp_path, 1)
-    p.cfg.stage2_from, p.cfg.baselines = stage2_from, baselines
+    p.cfg.stage2_from, p.cfg.baselines, p.cfg.vision_pretrain = stage2_from, baselines, vision
     batches = []
 
     def record(jobs, distributed=True):
@@ -55,6 +55,21 @@ def test_probe_structure_continues_the_probe(tmp_path):
         assert _init(rows[n]) == "probe" and rows[n]["data.train"].endswith("stage2/train.jsonl")
 
 
+@pytest.mark.parametrize("structure", ["probe", "stage1"])
+def test_vision_pretrain_puts_stage0_first_and_freezes_the_vit_after_it(tmp_path, structure):
+    batches = _plan(tmp_path, structure, vision=True)
+    assert [n for n, _ in batches[0]] == ["stage0"] and [n for n, _ in batches[1]] == ["stage1"]
+    rows = {n: s for b in batches for n, s in b}
+    assert "model.init" not in rows["stage0"] and "model.freeze_vision" not in rows["stage0"]
+    assert rows["stage0"]["data.val"].endswith("data/val.jsonl")
+    assert _init(rows["stage1"]) == "stage0"
+    trained = [n for n in rows if n not in ("stage0", "fast-slow")]
+    assert len(trained) == (6 if structure == "probe" else 5)
+    assert all(rows[n]["model.freeze_vision"] == "true" for n in trained)
+    plain = {n: s for b in _plan(tmp_path, structure) for n, s in b}
+    assert "stage0" not in plain and not any("model.freeze_vision" in s for s in plain.values())
+
+
 def test_without_baselines_only_the_fast_and_slow_row_follows(tmp_path):
     names = [[n for n, _ in b] for b in _plan(tmp_path, "stage1", baselines=False)]
     assert names == [["stage1"], ["nocot"], ["fast-slow"], ["cot_mix"]]
@@ -65,7 +80,7 @@ def test_unknown_structure_is_a_one_line_error(tmp_path):
         _plan(tmp_path, "nope")
 
 
-@pytest.mark.parametrize("preset", ["micro", "tiny", "tiny-long"])
+@pytest.mark.parametrize("preset", ["micro", "tiny", "tiny-long", "tiny-paper"])
 def test_every_preset_file_loads(preset):
     # A stale key in a preset would only fail minutes into `make demo`; load every file now.
     from drive_r1.config import load_config
@@ -76,3 +91,4 @@ def test_every_preset_file_loads(preset):
     assert p.cfg.stage2_from in ("stage1", "probe")
     for name, cls in (("stage1_qa", SFTRecipe), ("nocot", SFTRecipe), ("stage2", SFTRecipe), ("grpo", GRPORecipe)):
         load_config(cls, p.configs / f"{name}.toml")
+    assert load_config(SFTRecipe, p.configs / "stage0_vision.toml").stage == "vision"

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parent.parent
 SFT_STAGES = ("stage1", "probe", "nocot", "cot_mix", "cot_long", "cot_short")
@@ -100,16 +101,27 @@ def test_fresh_deletes_only_a_pipeline_run_directory(tmp_path):
 
 def test_paper_structure_runs_end_to_end(tmp_path):
     # stage2_from = "stage1" (the paper): every planning row starts from stage-1, the no-CoT row is the probe.
+    # With vision_pretrain, stage 0 comes first and every later SFT step keeps its ViT.
     import tomllib
+    from safetensors.torch import load_file
 
     runs = tmp_path / "paper"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "drive_r1.pipeline", "demo", "--preset", "micro", "--runs",
-                           str(runs), "--set", "stage2_from=stage1"], cwd=REPO, env=env, capture_output=True,
+                           str(runs), "--set", "stage2_from=stage1", "--set", "vision_pretrain=true"], cwd=REPO,
+                          env=env, capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert tomllib.loads((runs / "pipeline.toml").read_text())["stage2_from"] == "stage1"
     assert not (runs / "probe").exists()
+    vit = {k: v for k, v in load_file(runs / "stage0" / "model" / "model.safetensors").items()
+           if k.startswith(("vision_model.", "mlp1."))}
+    fresh = tomllib.loads((runs / "stage0" / "config.toml").read_text())
+    assert fresh["stage"] == "vision" and fresh["model"]["init"] == ""
+    assert tomllib.loads((runs / "stage1" / "config.toml").read_text())["model"]["init"] == str(runs / "stage0" / "model")
+    for name in ("stage1", "nocot", "cot_mix"):  # the stage-0 ViT and projector pass through unchanged
+        after = load_file(runs / name / "model" / "model.safetensors")
+        assert all(torch.equal(after[k], v) for k, v in vit.items()), name
     stage1 = str(runs / "stage1" / "model")
     for name in ("nocot", "cot_short", "cot_long", "cot_mix"):
         cfg = tomllib.loads((runs / name / "config.toml").read_text())

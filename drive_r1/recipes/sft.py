@@ -1,6 +1,9 @@
 """`drive-r1 train sft --config FILE.toml [--set key=value ...]`: supervised fine-tuning.
 
 Stages (the `stage` key):
+  vision  stage 0, for a model trained from scratch (not in the paper, which starts from pretrained InternVL2):
+        the ViT and its projector learn the answers of the perception questions through one linear detector per
+        answer, maximum over image tokens; the LM does not train (`drive_r1.recipes.vision`);
   qa    stage-1: the domain QA of every sample (answerable only from the images), so the model learns to look;
         one example per sample: its questions numbered in one turn, the answers numbered in the reply;
   plan  planning targets: `target = none` (trajectory only: the no-CoT model), `short`, `long`, or `mix`
@@ -35,19 +38,20 @@ from drive_r1.recipes.common import (
     require,
     tokenizer_corpus,
 )
+from drive_r1.recipes.vision import detector_tasks, vision_train
 from grpo_core.config import SFTConfig
 from grpo_core.dist import init_distributed
 from grpo_core.sft import sft_train
 from vlm import encode_prompt
 
-STAGES = ("qa", "plan")
+STAGES = ("vision", "qa", "plan")
 TARGETS = ("none", "short", "long", "mix")
 
 
 @dataclass
 class SFTRecipe:
     out: str = ""  # run directory: model/, config.toml, train/metrics.jsonl
-    stage: str = "plan"  # qa (stage-1 domain QA) | plan (trajectory targets)
+    stage: str = "plan"  # vision (stage 0: ViT detectors) | qa (stage-1 domain QA) | plan (trajectory targets)
     target: str = "mix"  # for stage plan: none | short | long | mix (per-sample cot_mode)
     # Fraction of planning examples shown blank images. A VLM pretrained on text has seen prompts without
     # images; a model trained from scratch has not, and a blank image would then measure its robustness to an
@@ -97,12 +101,22 @@ def run(recipe: SFTRecipe) -> list[dict]:
     samples = read_samples(require(recipe.data.train, "data.train"), check_images=True)
     if recipe.data.limit:
         samples = samples[: recipe.data.limit]
+    if recipe.stage == "vision" and recipe.model.freeze_vision:
+        raise ConfigError("stage = 'vision' trains the vision encoder; set model.freeze_vision = false")
+    val = read_samples(recipe.data.val, check_images=True) if recipe.stage == "vision" and recipe.data.val else []
     env = init_distributed(recipe.train.device, recipe.train.dist_timeout_s)
     model, tok = build_or_load(recipe.model, tokenizer_corpus(samples))
     model.to(env.device)
-    examples = build_examples(recipe, samples, tok, model)
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
-    history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
+    if recipe.stage == "vision":
+        tasks = detector_tasks(samples)
+        if not tasks.questions:
+            raise ConfigError(f"{recipe.data.train}: no QA question with a small answer set for stage 'vision'")
+        images = ImageStore(image_size_of(model))
+        history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val)
+    else:
+        examples = build_examples(recipe, samples, tok, model)
+        history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
@@ -110,7 +124,13 @@ def run(recipe: SFTRecipe) -> list[dict]:
 def main(argv: list[str]) -> int:
     recipe = parse_recipe_args("drive-r1 train sft", __doc__.split("\n\n")[0], SFTRecipe, argv)
     history = run(recipe)
-    if rank_zero() and history:
+    if rank_zero() and history and recipe.stage == "vision":
+        last = history[-1]
+        seen = (f"; val detector accuracy {100 * last['val/accuracy']:.1f}% (always the most common answer "
+                f"{100 * last['val/always_mode']:.1f}%)") if "val/accuracy" in last else ""
+        print(f"sft vision: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> {last['train/loss']:.3f}, "
+              f"train detector accuracy {100 * last['train/accuracy']:.1f}%{seen}; model in {recipe.out}/model")
+    elif rank_zero() and history:
         what = "qa" if recipe.stage == "qa" else f"plan/{recipe.target}"
         print(f"sft {what}: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> "
               f"{history[-1]['train/loss']:.3f}; model in {recipe.out}/model")

@@ -1,0 +1,223 @@
+"""Stage 0 for a model trained from scratch: the vision encoder learns to detect what the perception questions ask.
+
+`drive-r1 train sft` with `stage = "vision"`. Not a step of the paper, which starts from a pretrained InternVL2: it
+stands in for the pretraining a released InternViT brings. Every question text of the training QA with a small
+answer set (at most `max_answers` distinct answers, asked at least `min_count` times) becomes a classification
+task, and one linear detector per answer scores every image token; a question's logits are the maximum over the
+sample's image tokens (all cameras). The ViT and its projector (`mlp1`) train; the LM does not. The detectors are
+thrown away afterwards: what stays is a vision encoder whose tokens say "a braking vehicle is here".
+
+Why a maximum over tokens: it makes each fact a feature of the token where it is seen, which the LM can then find by
+content, as it finds a red light. Measured on the tiny preset (200 val scenes, exact answers of the stage-1 model
+after 600 steps with this encoder frozen; always-most-common-answer rate in brackets): lead distance 86 % (70 %),
+brake lights 94 % (70 %), blocked lane 92 % (56 %), light 98 % (62 %). Stage-1 alone, 200 steps, read only the light
+(78 %). Pooling by mean or by a learnt attention query left the ViT reading only the light after 400 steps, like
+stage-1 alone; a linear head on the flattened tokens read the facts too, but as positions, not as content.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from data.schema import PlanningSample
+from grpo_core.config import SFTConfig
+from grpo_core.dist import DistEnv, reduce_sums, shard_range
+from grpo_core.train_common import (
+    autocast,
+    build_optimizer,
+    build_scheduler,
+    guarded_update,
+    maybe_save,
+    start_run,
+    stream_take,
+    trainable_params,
+)
+from vlm import VLM
+
+
+@dataclass(frozen=True)
+class DetectorTasks:
+    """The classification tasks of stage 0: question texts, each with its answers in a fixed order."""
+
+    questions: tuple[str, ...]
+    answers: tuple[tuple[str, ...], ...]  # per question
+
+    @property
+    def offsets(self) -> list[int]:
+        """Index of each question's first class in the flat class axis, then the total."""
+        out = [0]
+        for a in self.answers:
+            out.append(out[-1] + len(a))
+        return out
+
+    def labels(self, sample: PlanningSample) -> list[tuple[int, int]]:
+        """[(question index, flat class index)] for the sample's QA pairs that are tasks with a known answer."""
+        qi = {q: i for i, q in enumerate(self.questions)}
+        off = self.offsets
+        out = []
+        for qa in sample.qa:
+            i = qi.get(qa["q"])
+            if i is not None and qa["a"] in self.answers[i]:
+                out.append((i, off[i] + self.answers[i].index(qa["a"])))
+        return out
+
+
+def detector_tasks(samples: Sequence[PlanningSample], max_answers: int = 32, min_count: int = 20) -> DetectorTasks:
+    """Question texts asked at least `min_count` times with at most `max_answers` distinct answers, sorted."""
+    answers: dict[str, Counter] = {}
+    for s in samples:
+        for qa in s.qa:
+            answers.setdefault(qa["q"], Counter())[qa["a"]] += 1
+    keep = sorted(q for q, c in answers.items() if sum(c.values()) >= min_count and len(c) <= max_answers)
+    return DetectorTasks(tuple(keep), tuple(tuple(sorted(answers[q])) for q in keep))
+
+
+class TokenDetectors(nn.Module):
+    """One linear detector per answer on every image token; a sample's logit is the maximum over its tokens."""
+
+    def __init__(self, hidden: int, n_classes: int) -> None:
+        super().__init__()
+        self.proj = nn.Linear(hidden, n_classes)
+        nn.init.normal_(self.proj.weight, 0.0, 0.02)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """tokens [B, T, H] (all image tokens of a sample, cameras concatenated) -> logits [B, C]."""
+        return self.proj(tokens).amax(dim=1)
+
+
+def detector_loss(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tensor, targets: torch.Tensor,
+                  offsets: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Summed cross-entropy of each (sample, question) pair over that question's classes only, and the count of
+    pairs whose arg-max is right.
+
+    logits [B, C] flat over all questions' classes; rows, questions, targets [P]: the pair's sample row, question
+    index and flat target class; offsets [Q + 1] from DetectorTasks.offsets."""
+    c = logits.shape[1]
+    cls = torch.arange(c, device=logits.device)
+    lo = torch.as_tensor(offsets[:-1], device=logits.device)[questions]  # [P]
+    hi = torch.as_tensor(offsets[1:], device=logits.device)[questions]
+    inside = (cls[None, :] >= lo[:, None]) & (cls[None, :] < hi[:, None])  # [P, C]
+    z = logits[rows].float().masked_fill(~inside, -math.inf)  # [P, C]
+    loss = nn.functional.cross_entropy(z, targets, reduction="sum")
+    right = (z.argmax(dim=1) == targets).sum()
+    return loss, right
+
+
+class VisionStage(nn.Module):
+    """What stage 0 trains: the VLM's vision encoder and projector (shared, not copied) and the detectors."""
+
+    def __init__(self, model: VLM, n_classes: int) -> None:
+        super().__init__()
+        if model.vision_model is None:
+            raise ValueError("stage = 'vision' needs a model with a vision encoder")
+        self.vision_model = model.vision_model
+        self.mlp1 = model.mlp1
+        self.detectors = TokenDetectors(model.cfg.lm.hidden_size, n_classes)
+        self._model = [model]  # not a submodule: the LM stays out of the optimizer and the checkpoint
+
+    def forward(self, pixel_values: torch.Tensor, n_images: int) -> torch.Tensor:
+        """pixel_values [B * n_images, 3, S, S] -> detector logits [B, C]."""
+        feats = self.mlp1(self._model[0].vit_features(pixel_values))  # [B * n, t, H]
+        return self.detectors(feats.reshape(-1, n_images * feats.shape[1], feats.shape[2]))
+
+
+def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: DetectorTasks, cfg: SFTConfig,
+                 env: DistEnv, val: Sequence[PlanningSample] = ()) -> list[dict[str, float]]:
+    """Train the vision encoder of `model` on the detector tasks. `pixels(sample)` gives [n_cameras, 3, S, S].
+
+    Returns the per-step metrics (reduced over ranks); with `val`, the last step's metrics also hold the detector
+    accuracy on it (`val/accuracy`) and the always-most-common-answer rate (`val/always_mode`)."""
+    cfg.validate()
+    for p in model.language_model.parameters():
+        p.requires_grad_(False)
+    stage = VisionStage(model, tasks.offsets[-1]).to(model.output_embedding().device)
+    device = model.output_embedding().device
+    labelled = [(s, tasks.labels(s)) for s in samples]
+    labelled = [(s, lab) for s, lab in labelled if lab]
+    if not labelled:
+        raise ValueError("no training sample has a QA pair that is a detector task")
+    n_images = len(labelled[0][0].images)
+    params = trainable_params(stage)
+    optimizer = build_optimizer(stage, cfg)
+    scheduler = build_scheduler(optimizer, cfg, cfg.steps)
+    run = start_run(env, cfg, stage, optimizer, scheduler, None)
+    lo, hi = shard_range(cfg.batch_size, env)
+    offsets = tasks.offsets
+    history: list[dict[str, float]] = []
+
+    def batch(items):
+        rows, qs, ts = [], [], []
+        for r, (_, lab) in enumerate(items):
+            for q, t in lab:
+                rows.append(r), qs.append(q), ts.append(t)
+        px = torch.cat([pixels(s) for s, _ in items]).to(device)
+        return px, *(torch.tensor(v, device=device) for v in (rows, qs, ts))
+
+    stage.train()
+    while run.step < cfg.steps:
+        t0 = time.perf_counter()
+        order = stream_take(len(labelled), run.cursor, cfg.batch_size, cfg.seed)[lo:hi]
+        items = [labelled[i] for i in order]
+        n_pairs = reduce_sums(env, {"pairs": sum(len(lab) for _, lab in items)})["pairs"]
+        loss_sum = right_sum = 0.0
+        for k in range(0, len(items), cfg.micro_batch_size):
+            px, rows, qs, ts = batch(items[k : k + cfg.micro_batch_size])
+            with autocast(device, cfg.bf16):
+                logits = stage(px, n_images)
+            loss, right = detector_loss(logits, rows, qs, ts, offsets)
+            (loss / n_pairs).backward()
+            loss_sum += float(loss.detach())
+            right_sum += float(right)
+        lr = optimizer.param_groups[0]["lr"]
+        norm, skipped = guarded_update(env, params, optimizer, scheduler, cfg, not math.isfinite(loss_sum))
+        run.guard.record(skipped, run.step + 1)
+        r = reduce_sums(env, {"loss": loss_sum, "right": right_sum})
+        dt = time.perf_counter() - t0
+        metrics = {"train/loss": r["loss"] / max(n_pairs, 1.0), "train/accuracy": r["right"] / max(n_pairs, 1.0),
+                   "train/pairs": n_pairs, "train/grad_norm": norm, "train/lr": lr, "train/skipped": float(skipped),
+                   "perf/step_s": dt}
+        run.step += 1
+        run.cursor += cfg.batch_size
+        if run.step == cfg.steps and val:
+            metrics.update(detector_accuracy(stage, val, pixels, tasks, n_images, cfg))
+        run.logger.log(run.step, metrics)
+        history.append(metrics)
+        maybe_save(run, stage, optimizer, scheduler, None)
+    run.logger.close()
+    return history
+
+
+def detector_accuracy(stage: VisionStage, samples, pixels, tasks: DetectorTasks, n_images: int, cfg: SFTConfig,
+                      chunk: int = 64) -> dict[str, float]:
+    """{val/accuracy, val/always_mode}: the detectors' exact answers on `samples`, and always the most common one."""
+    device = stage.detectors.proj.weight.device
+    offsets = tasks.offsets
+    right = n = 0
+    counts: dict[int, Counter] = {}
+    stage.eval()
+    with torch.no_grad():
+        for k in range(0, len(samples), chunk):
+            part = [(s, tasks.labels(s)) for s in samples[k : k + chunk]]
+            part = [(s, lab) for s, lab in part if lab]
+            if not part:
+                continue
+            px = torch.cat([pixels(s) for s, _ in part]).to(device)
+            with autocast(device, cfg.bf16):
+                logits = stage(px, n_images)
+            rows, qs, ts = zip(*[(r, q, t) for r, (_, lab) in enumerate(part) for q, t in lab])
+            _, got = detector_loss(logits, *(torch.tensor(v, device=device) for v in (rows, qs, ts)), offsets)
+            right += int(got)
+            n += len(rows)
+            for q, t in zip(qs, ts):
+                counts.setdefault(q, Counter())[t] += 1
+    stage.train()
+    mode = sum(c.most_common(1)[0][1] for c in counts.values())
+    return {"val/accuracy": right / max(n, 1), "val/always_mode": mode / max(n, 1)}

@@ -1,0 +1,97 @@
+"""Stage 0 (`stage = "vision"`): the detector tasks, the loss against a slow reference, and a micro model that
+learns a fact only its images show while its LM stays untouched."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from data.schema import PlanningSample
+from drive_r1.recipes.common import ImageStore, ModelSection, build_or_load
+from drive_r1.recipes.vision import TokenDetectors, detector_loss, detector_tasks, vision_train
+from grpo_core.config import SFTConfig
+from grpo_core.dist import init_distributed
+
+
+def sample(sid, pairs, images=(), root=""):
+    return PlanningSample(id=sid, scene=sid, images=list(images), ego_history=[[0.0, 0.0]] * 4,
+                          ego_status={"speed": 1.0}, command="FORWARD", future=[[0.0, 0.0]] * 6,
+                          future_mask=[1] * 6, meta_action={}, root=root,
+                          qa=[{"domain": "element recognition", "q": q, "a": a} for q, a in pairs])
+
+
+def test_detector_tasks_by_hand():
+    samples = [sample("a", [("Light?", "red"), ("Free text?", "x1")]),
+               sample("b", [("Light?", "green"), ("Free text?", "x2")]),
+               sample("c", [("Light?", "red"), ("Rare?", "y"), ("Free text?", "x3")])]
+    tasks = detector_tasks(samples, max_answers=2, min_count=2)
+    # "Free text?" has 3 answers (> 2), "Rare?" is asked once (< 2)
+    assert tasks.questions == ("Light?",) and tasks.answers == (("green", "red"),)
+    assert tasks.offsets == [0, 2]
+    assert tasks.labels(samples[0]) == [(0, 1)] and tasks.labels(samples[1]) == [(0, 0)]
+    assert tasks.labels(sample("d", [("Light?", "blue")])) == []  # an answer never seen in training
+    two = detector_tasks(samples, max_answers=3, min_count=1)
+    assert two.questions == ("Free text?", "Light?", "Rare?") and two.offsets == [0, 3, 5, 6]
+    assert two.labels(samples[2]) == [(1, 4), (2, 5), (0, 2)]
+
+
+def test_token_detectors_take_the_maximum_over_tokens():
+    det = TokenDetectors(hidden=3, n_classes=2)
+    with torch.no_grad():
+        det.proj.weight.copy_(torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
+        det.proj.bias.zero_()
+    tokens = torch.tensor([[[0.5, 9.0, 2.0], [-1.0, 0.0, -3.0]]])  # [B=1, T=2, H=3]
+    assert det(tokens).tolist() == [[0.5, 3.0]]
+
+
+def test_detector_loss_matches_a_slow_reference():
+    g = torch.Generator().manual_seed(0)
+    offsets = [0, 4, 7, 9]  # three questions with 4, 3 and 2 classes
+    logits = torch.randn(5, 9, generator=g) * 3
+    rows = torch.tensor([0, 0, 1, 2, 3, 4, 4, 4])
+    qs = torch.tensor([0, 2, 1, 0, 2, 0, 1, 2])
+    ts = torch.tensor([offsets[q] + int(torch.randint(offsets[q + 1] - offsets[q], (1,), generator=g))
+                       for q in qs.tolist()])
+    loss, right = detector_loss(logits, rows, qs, ts, offsets)
+    ref_loss, ref_right = 0.0, 0
+    for r, q, t in zip(rows.tolist(), qs.tolist(), ts.tolist()):
+        z = logits[r, offsets[q] : offsets[q + 1]]
+        ref_loss -= float(torch.log_softmax(z, 0)[t - offsets[q]])
+        ref_right += int(int(z.argmax()) == t - offsets[q])
+    assert math.isclose(float(loss), ref_loss, rel_tol=1e-5)
+    assert int(right) == ref_right
+
+
+@pytest.fixture(scope="module")
+def colour_world(tmp_path_factory):
+    """Solid red or green camera images; the question 'Colour?' is answerable only from them."""
+    d = tmp_path_factory.mktemp("colours")
+    rng = np.random.default_rng(0)
+    samples = []
+    for i in range(48):
+        colour = ["red", "green"][i % 2]
+        rgb = (220, 30, 30) if colour == "red" else (30, 200, 40)
+        noise = rng.integers(-20, 20, (56, 56, 3))
+        Image.fromarray(np.clip(np.array(rgb) + noise, 0, 255).astype(np.uint8)).save(d / f"{i}.png")
+        samples.append(sample(f"s{i}", [("Colour?", colour)], [{"camera": "CAM_FRONT", "path": f"{i}.png"}],
+                              root=str(d)))
+    return samples
+
+
+def test_vision_stage_learns_what_the_images_show_and_leaves_the_lm(colour_world):
+    torch.manual_seed(0)
+    model, _ = build_or_load(ModelSection(preset="micro", vocab_size=512), ["Colour? red green"] * 4)
+    lm_before = {k: v.clone() for k, v in model.language_model.state_dict().items()}
+    vit_before = {k: v.clone() for k, v in model.vision_model.state_dict().items()}
+    tasks = detector_tasks(colour_world)
+    cfg = SFTConfig(steps=30, batch_size=16, micro_batch_size=8, lr=3e-3, warmup_steps=2, progress=False)
+    store = ImageStore(model.cfg.vision.image_size)
+    history = vision_train(model, colour_world[:32], store.pixels, tasks, cfg, init_distributed("cpu"),
+                           val=colour_world[32:])
+    assert all(math.isfinite(h["train/loss"]) for h in history)
+    assert history[-1]["train/loss"] < 0.5 * history[0]["train/loss"]
+    assert history[-1]["val/always_mode"] == 0.5 and history[-1]["val/accuracy"] == 1.0
+    assert all(torch.equal(v, lm_before[k]) for k, v in model.language_model.state_dict().items())
+    assert any(not torch.equal(v, vit_before[k]) for k, v in model.vision_model.state_dict().items())
