@@ -9,9 +9,11 @@ thrown away afterwards: what stays is a vision encoder whose tokens say "a braki
 
 Why a maximum over tokens: it makes each fact a feature of the token where it is seen, which the LM can then find by
 content, as it finds a red light. Measured on the tiny preset (200 val scenes, exact answers of the stage-1 model
-after 600 steps with this encoder frozen; always-most-common-answer rate in brackets): lead distance 86 % (70 %),
-brake lights 94 % (70 %), blocked lane 92 % (56 %), light 98 % (62 %). Stage-1 alone, 200 steps, read only the light
-(78 %). Pooling by mean or by a learnt attention query left the ViT reading only the light after 400 steps, like
+after 600 steps with this encoder frozen; always-most-common-answer rate in brackets): with the tasks built here (one
+per question text), light 99 % (62 %), bend 98 % (89 %), blocked lane 78 % (56 %), lead distance 65 % (70 %), brake
+lights 62 % (70 %). An experiment with one task per question position (a question's phrasings merged) read lead
+distance 86 % and brake lights 94 %. Stage-1 alone, 200 steps, read only the light (78 %). Pooling by mean or by a
+learnt attention query left the ViT reading only the light after 400 steps, like
 stage-1 alone; a linear head on the flattened tokens read the facts too, but as positions, not as content.
 """
 
