@@ -54,6 +54,13 @@ def test_wrong_typed_value(world):
                    "sideways")
 
 
+def test_vision_stage_with_a_frozen_vit_is_a_one_line_error(world, tmp_path):
+    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
+                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
+                       "model.freeze_vision=true"), "freeze_vision")
+    assert not (tmp_path / "v").exists()
+
+
 def test_missing_model_directory(world, tmp_path):
     one_line_error(cli("eval", "--model", str(tmp_path / "nope"), "--data", str(world / "val.jsonl")), "nope")
     one_line_error(cli("eval-qa", "--model", str(tmp_path / "nope"), "--data", str(world / "val.jsonl")), "nope")
