@@ -124,6 +124,7 @@ def main(argv: list[str]) -> int:
     print("exact answers with the images / blank images / always the most common answer:")
     for d, r in result["by_domain"].items():
         print(f"  {d}: {100 * r['image']:.1f}% / {100 * r['blank']:.1f}% / {100 * r['always_mode']:.1f}%")
-    for q, r in result["by_question"].items():
+    common = sorted(result["by_question"].items(), key=lambda kv: -kv[1]["n"])[:40]
+    for q, r in sorted(kv for kv in common if kv[1]["n"] >= 10):  # free-text sets (DriveLM) ask most things once
         print(f"    {q} (n={r['n']}): {100 * r['image']:.1f}% / {100 * r['blank']:.1f}% / {100 * r['always_mode']:.1f}%")
     return 0
