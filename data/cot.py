@@ -60,7 +60,8 @@ def _pick(rng: np.random.Generator, options: list[str]) -> str:
 
 
 # The cue sentence's grammar: family -> its phrasings. `_cue_sentence` draws from it and `parse_decision` reads it
-# back, so a generated CoT can be checked against the reference one for naming the same cue (`same_cue`).
+# back, so a generated CoT can be checked against the reference one for naming the same cue
+# (`drive_r1.recipes.evaluate.reasoning_accuracy`).
 CUE_TEMPLATES: dict[str, list[str]] = {
     "light": ["the light ahead is {state}", "the traffic light shows {state}", "a {state} light is ahead"],
     "turn": ["the light is {state} for my {command} turn"],

@@ -94,4 +94,15 @@ def test_vision_stage_learns_what_the_images_show_and_leaves_the_lm(colour_world
     assert history[-1]["train/loss"] < 0.5 * history[0]["train/loss"]
     assert history[-1]["val/always_mode"] == 0.5 and history[-1]["val/accuracy"] == 1.0
     assert all(torch.equal(v, lm_before[k]) for k, v in model.language_model.state_dict().items())
+    assert all(p.requires_grad for p in model.language_model.parameters())  # handed back trainable
     assert any(not torch.equal(v, vit_before[k]) for k, v in model.vision_model.state_dict().items())
+
+
+def test_samples_with_different_cameras_are_an_error_naming_one(colour_world):
+    model, _ = build_or_load(ModelSection(preset="micro", vocab_size=512), ["Colour? red green"] * 4)
+    odd = sample("odd", [("Colour?", "red")], [], root="")
+    cfg = SFTConfig(steps=1, batch_size=4, micro_batch_size=4, progress=False)
+    store = ImageStore(model.cfg.vision.image_size)
+    with pytest.raises(ValueError, match="sample odd has 0 camera images"):
+        vision_train(model, colour_world[:4] + [odd], store.pixels, detector_tasks(colour_world), cfg,
+                     init_distributed("cpu"))

@@ -13,8 +13,8 @@ after 600 steps with this encoder frozen; always-most-common-answer rate in brac
 per question text), light 99 % (62 %), bend 98 % (89 %), blocked lane 78 % (56 %), lead distance 65 % (70 %), brake
 lights 62 % (70 %). An experiment with one task per question position (a question's phrasings merged) read lead
 distance 86 % and brake lights 94 %. Stage-1 alone, 200 steps, read only the light (78 %). Pooling by mean or by a
-learnt attention query left the ViT reading only the light after 400 steps, like
-stage-1 alone; a linear head on the flattened tokens read the facts too, but as positions, not as content.
+learnt attention query left the ViT reading only the light after 400 steps, like stage-1 alone; a linear head on
+the flattened tokens read the facts too, but as positions, not as content.
 """
 
 from __future__ import annotations
@@ -138,15 +138,20 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     Returns the per-step metrics (reduced over ranks); with `val`, the last step's metrics also hold the detector
     accuracy on it (`val/accuracy`) and the always-most-common-answer rate (`val/always_mode`)."""
     cfg.validate()
-    for p in model.language_model.parameters():
-        p.requires_grad_(False)
-    stage = VisionStage(model, tasks.offsets[-1]).to(model.output_embedding().device)
-    device = model.output_embedding().device
     labelled = [(s, tasks.labels(s)) for s in samples]
     labelled = [(s, lab) for s, lab in labelled if lab]
     if not labelled:
         raise ValueError("no training sample has a QA pair that is a detector task")
     n_images = len(labelled[0][0].images)
+    for s in [s for s, _ in labelled] + list(val):
+        if len(s.images) != n_images or n_images == 0:
+            raise ValueError(f"stage 'vision': sample {s.id} has {len(s.images)} camera images, sample "
+                             f"{labelled[0][0].id} has {n_images}; every sample needs the same cameras (at least one)")
+    lm_grad = [p.requires_grad for p in model.language_model.parameters()]
+    for p in model.language_model.parameters():
+        p.requires_grad_(False)
+    stage = VisionStage(model, tasks.offsets[-1]).to(model.output_embedding().device)
+    device = model.output_embedding().device
     params = trainable_params(stage)
     optimizer = build_optimizer(stage, cfg)
     scheduler = build_scheduler(optimizer, cfg, cfg.steps)
@@ -194,6 +199,8 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
         history.append(metrics)
         maybe_save(run, stage, optimizer, scheduler, None)
     run.logger.close()
+    for p, g in zip(model.language_model.parameters(), lm_grad):  # the caller's model as it was given, LM-wise
+        p.requires_grad_(g)
     return history
 
 
