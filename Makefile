@@ -6,7 +6,7 @@ PYTHON  := $(BIN)/python
 # The CPU build of torch 2.13.0 that lies on this machine's disk. An unpinned torch would pull a CUDA build.
 TORCH_PIN ?= torch==2.13.0
 STAMP   := $(VENV)/.installed
-PRESET  ?= tiny
+PRESET  ?= tiny-vision
 RUNS    ?= runs/$(PRESET)
 NPROC   ?= 1
 SET     ?=

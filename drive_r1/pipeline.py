@@ -1,7 +1,7 @@
 """The Drive-R1 pipeline on the built-in world, step by step: what `make data`, `make train-sft`,
 `make train-grpo`, `make eval` and `make demo` run.
 
-    python -m drive_r1.pipeline STEP [--preset tiny] [--runs runs/tiny] [--nproc N] [--set key=value ...]
+    python -m drive_r1.pipeline STEP [--preset tiny-vision] [--runs runs/tiny-vision] [--nproc N] [--set key=value ...]
 
 STEP is one of data, train-sft, train-grpo, eval, demo (all of them, then the results table and pictures).
 Training steps resume from the checkpoints they find under RUNS; `--fresh` deletes RUNS first (`make demo` does).
@@ -231,7 +231,7 @@ STEPS = ("data", "train-sft", "train-grpo", "eval", "demo")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m drive_r1.pipeline", description=__doc__.split("\n\n")[0])
     ap.add_argument("step", choices=STEPS)
-    ap.add_argument("--preset", default="tiny", help="configs/PRESET/ holds the step configs (default tiny)")
+    ap.add_argument("--preset", default="tiny-vision", help="configs/PRESET/ holds the step configs (default tiny-vision)")
     ap.add_argument("--runs", help="run directory (default runs/PRESET)")
     ap.add_argument("--nproc", type=int, default=int(os.environ.get("NPROC", "1")),
                     help="processes per step (torchrun) for training and eval (default 1)")

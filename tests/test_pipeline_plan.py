@@ -80,7 +80,14 @@ def test_unknown_structure_is_a_one_line_error(tmp_path):
         _plan(tmp_path, "nope")
 
 
-@pytest.mark.parametrize("preset", ["micro", "tiny", "tiny-long", "tiny-paper"])
+PRESETS = sorted(d.name for d in (Path(__file__).parent.parent / "configs").iterdir() if d.is_dir())
+
+
+def test_the_presets_are_found():
+    assert {"micro", "tiny", "tiny-vision"} <= set(PRESETS)
+
+
+@pytest.mark.parametrize("preset", PRESETS)
 def test_every_preset_file_loads(preset):
     # A stale key in a preset would only fail minutes into `make demo`; load every file now.
     from drive_r1.config import load_config

@@ -28,13 +28,30 @@ def test_detector_tasks_by_hand():
                sample("c", [("Light?", "red"), ("Rare?", "y"), ("Free text?", "x3")])]
     tasks = detector_tasks(samples, max_answers=2, min_count=2)
     # "Free text?" has 3 answers (> 2), "Rare?" is asked once (< 2)
-    assert tasks.questions == ("Light?",) and tasks.answers == (("green", "red"),)
+    assert tasks.questions == (("Light?",),) and tasks.answers == (("green", "red"),)
     assert tasks.offsets == [0, 2]
     assert tasks.labels(samples[0]) == [(0, 1)] and tasks.labels(samples[1]) == [(0, 0)]
     assert tasks.labels(sample("d", [("Light?", "blue")])) == []  # an answer never seen in training
     two = detector_tasks(samples, max_answers=3, min_count=1)
-    assert two.questions == ("Free text?", "Light?", "Rare?") and two.offsets == [0, 3, 5, 6]
+    assert two.questions == (("Free text?",), ("Light?",), ("Rare?",)) and two.offsets == [0, 3, 5, 6]
     assert two.labels(samples[2]) == [(1, 4), (2, 5), (0, 2)]
+
+
+def test_detector_tasks_merge_phrasings_not_facts():
+    # "Light?" and "Signal?" phrase one fact: same domain, same answers, never asked together. "Ped?" and "Car?"
+    # share the yes / no answers but are asked side by side, so they stay apart; "Bend?" is of another domain.
+    pairs = [[("Light?", "red"), ("Ped?", "yes"), ("Car?", "no")], [("Signal?", "green"), ("Ped?", "no"), ("Car?", "yes")],
+             [("Light?", "green"), ("Ped?", "no"), ("Car?", "no")], [("Signal?", "red"), ("Ped?", "yes"), ("Car?", "yes")]]
+    samples = [sample(str(i), p) for i, p in enumerate(pairs)]
+    samples[0].qa.append({"domain": "traffic graph", "q": "Bend?", "a": "yes"})
+    samples[1].qa.append({"domain": "traffic graph", "q": "Bend?", "a": "no"})
+    tasks = detector_tasks(samples, max_answers=2, min_count=1)
+    assert tasks.questions == (("Bend?",), ("Car?",), ("Light?", "Signal?"), ("Ped?",))
+    assert tasks.answers == (("no", "yes"), ("no", "yes"), ("green", "red"), ("no", "yes"))
+    assert tasks.offsets == [0, 2, 4, 6, 8]
+    assert tasks.labels(samples[1]) == [(2, 4), (3, 6), (1, 3), (0, 0)]
+    apart = detector_tasks(samples, max_answers=2, min_count=1, merge=False)
+    assert apart.questions == (("Bend?",), ("Car?",), ("Light?",), ("Ped?",), ("Signal?",))
 
 
 def test_token_detectors_take_the_maximum_over_tokens():

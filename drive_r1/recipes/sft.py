@@ -130,6 +130,9 @@ def main(argv: list[str]) -> int:
                 f"{100 * last['val/always_mode']:.1f}%)") if "val/accuracy" in last else ""
         print(f"sft vision: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> {last['train/loss']:.3f}, "
               f"train detector accuracy {100 * last['train/accuracy']:.1f}%{seen}; model in {recipe.out}/model")
+        for key in sorted(k for k in last if k.startswith("val/accuracy/")):
+            q = key[len("val/accuracy/"):]
+            print(f"  {100 * last[key]:5.1f}% (always-mode {100 * last['val/always_mode/' + q]:5.1f}%)  {q}")
     elif rank_zero() and history:
         what = "qa" if recipe.stage == "qa" else f"plan/{recipe.target}"
         print(f"sft {what}: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> "

@@ -1,20 +1,22 @@
 """Stage 0 for a model trained from scratch: the vision encoder learns to detect what the perception questions ask.
 
 `drive-r1 train sft` with `stage = "vision"`. Not a step of the paper, which starts from a pretrained InternVL2: it
-stands in for the pretraining a released InternViT brings. Every question text of the training QA with a small
-answer set (at most `max_answers` distinct answers, asked at least `min_count` times) becomes a classification
-task, and one linear detector per answer scores every image token; a question's logits are the maximum over the
+stands in for the pretraining a released InternViT brings. Every question of the training QA with a small answer
+set (at most `max_answers` distinct answers, asked at least `min_count` times; its phrasings merged) becomes a
+classification task, and one linear detector per answer scores every image token; a question's logits are the maximum over the
 sample's image tokens (all cameras). The ViT and its projector (`mlp1`) train; the LM does not. The detectors are
 thrown away afterwards: what stays is a vision encoder whose tokens say "a braking vehicle is here".
 
 Why a maximum over tokens: it makes each fact a feature of the token where it is seen, which the LM can then find by
-content, as it finds a red light. Measured on the tiny preset (200 val scenes, exact answers of the stage-1 model
-after 600 steps with this encoder frozen; always-most-common-answer rate in brackets): with the tasks built here (one
-per question text), light 99 % (62 %), bend 98 % (89 %), blocked lane 78 % (56 %), lead distance 65 % (70 %), brake
-lights 62 % (70 %). An experiment with one task per question position (a question's phrasings merged) read lead
-distance 86 % and brake lights 94 %. Stage-1 alone, 200 steps, read only the light (78 %). Pooling by mean or by a
-learnt attention query left the ViT reading only the light after 400 steps, like stage-1 alone; a linear head on
-the flattened tokens read the facts too, but as positions, not as content.
+content, as it finds a red light. Pooling by mean or by a learnt attention query left the ViT reading only the light
+after 400 steps, like stage-1 alone; a linear head on the flattened tokens read the facts too, but as positions, not
+as content.
+
+Why phrasings are merged (`detector_tasks(merge=True)`): measured on the tiny preset (200 val scenes, exact answers
+of the stage-1 model with this encoder frozen; always-most-common-answer rate in brackets), one task per question
+text and 600 stage-1 steps read the light at 99 % (62 %) but the brake lights at 62 % (70 %) and the gap to the car in
+front at 65 % (66 %); with phrasings merged, 400 stage-1 steps read 97, 84 and 79 %, and 81 % of all answers exactly
+(against 74 %). Stage-1 alone, 200 steps, read only the light (78 %).
 """
 
 from __future__ import annotations
@@ -46,22 +48,27 @@ from vlm import VLM
 
 @dataclass(frozen=True)
 class DetectorTasks:
-    """The classification tasks of stage 0: question texts, each with its answers in a fixed order."""
+    """The classification tasks of stage 0: each task is one or more phrasings of a question, with its answers in a
+    fixed order."""
 
-    questions: tuple[str, ...]
-    answers: tuple[tuple[str, ...], ...]  # per question
+    questions: tuple[tuple[str, ...], ...]  # per task, its phrasings (question texts)
+    answers: tuple[tuple[str, ...], ...]  # per task
 
     @property
     def offsets(self) -> list[int]:
-        """Index of each question's first class in the flat class axis, then the total."""
+        """Index of each task's first class in the flat class axis, then the total."""
         out = [0]
         for a in self.answers:
             out.append(out[-1] + len(a))
         return out
 
-    def labels(self, sample: PlanningSample) -> list[tuple[int, int]]:
-        """[(question index, flat class index)] for the sample's QA pairs that are tasks with a known answer."""
-        qi = {q: i for i, q in enumerate(self.questions)}
+    def task_of(self) -> dict[str, int]:
+        """{question text: task index}."""
+        return {q: i for i, qs in enumerate(self.questions) for q in qs}
+
+    def labels(self, sample: PlanningSample, task_of: dict[str, int] | None = None) -> list[tuple[int, int]]:
+        """[(task index, flat class index)] for the sample's QA pairs that are tasks with a known answer."""
+        qi = self.task_of() if task_of is None else task_of
         off = self.offsets
         out = []
         for qa in sample.qa:
@@ -71,14 +78,40 @@ class DetectorTasks:
         return out
 
 
-def detector_tasks(samples: Sequence[PlanningSample], max_answers: int = 32, min_count: int = 20) -> DetectorTasks:
-    """Question texts asked at least `min_count` times with at most `max_answers` distinct answers, sorted."""
+def detector_tasks(samples: Sequence[PlanningSample], max_answers: int = 32, min_count: int = 20,
+                   merge: bool = True) -> DetectorTasks:
+    """Question texts asked at least `min_count` times with at most `max_answers` distinct answers.
+
+    With `merge`, phrasings of one question become one task: question texts of the same domain with the same answer
+    set that are never asked in the same sample (a scene asks each fact once; two facts that share an answer set,
+    yes / no say, are asked side by side). Tasks are sorted by their first phrasing."""
     answers: dict[str, Counter] = {}
+    domain: dict[str, str] = {}
     for s in samples:
         for qa in s.qa:
             answers.setdefault(qa["q"], Counter())[qa["a"]] += 1
+            domain.setdefault(qa["q"], qa.get("domain", ""))
     keep = sorted(q for q, c in answers.items() if sum(c.values()) >= min_count and len(c) <= max_answers)
-    return DetectorTasks(tuple(keep), tuple(tuple(sorted(answers[q])) for q in keep))
+    groups: list[list[str]] = []
+    if merge:
+        asked_with: dict[str, set[str]] = {q: set() for q in keep}
+        for s in samples:
+            qs = [qa["q"] for qa in s.qa if qa["q"] in asked_with]
+            for q in qs:
+                asked_with[q].update(qs)
+        by_key: dict[tuple[str, frozenset], list[list[str]]] = {}
+        for q in keep:
+            cands = by_key.setdefault((domain[q], frozenset(answers[q])), [])
+            home = next((g for g in cands if not any(o in asked_with[q] for o in g)), None)
+            if home is None:
+                cands.append([q])
+                groups.append(cands[-1])
+            else:
+                home.append(q)
+    else:
+        groups = [[q] for q in keep]
+    return DetectorTasks(tuple(tuple(g) for g in groups),
+                         tuple(tuple(sorted(set().union(*(answers[q] for q in g)))) for g in groups))
 
 
 class TokenDetectors(nn.Module):
@@ -95,19 +128,25 @@ class TokenDetectors(nn.Module):
         return self.proj(tokens).amax(dim=1)
 
 
-def detector_loss(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tensor, targets: torch.Tensor,
-                  offsets: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Summed cross-entropy of each (sample, question) pair over that question's classes only, and the count of
-    pairs whose arg-max is right.
-
-    logits [B, C] flat over all questions' classes; rows, questions, targets [P]: the pair's sample row, question
-    index and flat target class; offsets [Q + 1] from DetectorTasks.offsets."""
+def _pair_logits(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tensor,
+                 offsets: Sequence[int]) -> torch.Tensor:
+    """logits [B, C] flat over all tasks' classes -> [P, C] per (sample, task) pair, -inf outside the task's classes."""
     c = logits.shape[1]
     cls = torch.arange(c, device=logits.device)
     lo = torch.as_tensor(offsets[:-1], device=logits.device)[questions]  # [P]
     hi = torch.as_tensor(offsets[1:], device=logits.device)[questions]
     inside = (cls[None, :] >= lo[:, None]) & (cls[None, :] < hi[:, None])  # [P, C]
-    z = logits[rows].float().masked_fill(~inside, -math.inf)  # [P, C]
+    return logits[rows].float().masked_fill(~inside, -math.inf)
+
+
+def detector_loss(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tensor, targets: torch.Tensor,
+                  offsets: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Summed cross-entropy of each (sample, task) pair over that task's classes only, and the count of pairs whose
+    arg-max is right.
+
+    logits [B, C] flat over all tasks' classes; rows, questions, targets [P]: the pair's sample row, task index and
+    flat target class; offsets [Q + 1] from DetectorTasks.offsets."""
+    z = _pair_logits(logits, rows, questions, offsets)  # [P, C]
     loss = nn.functional.cross_entropy(z, targets, reduction="sum")
     right = (z.argmax(dim=1) == targets).sum()
     return loss, right
@@ -138,7 +177,8 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     Returns the per-step metrics (reduced over ranks); with `val`, the last step's metrics also hold the detector
     accuracy on it (`val/accuracy`) and the always-most-common-answer rate (`val/always_mode`)."""
     cfg.validate()
-    labelled = [(s, tasks.labels(s)) for s in samples]
+    task_of = tasks.task_of()
+    labelled = [(s, tasks.labels(s, task_of)) for s in samples]
     labelled = [(s, lab) for s, lab in labelled if lab]
     if not labelled:
         raise ValueError("no training sample has a QA pair that is a detector task")
@@ -206,15 +246,17 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
 
 def detector_accuracy(stage: VisionStage, samples, pixels, tasks: DetectorTasks, n_images: int, cfg: SFTConfig,
                       chunk: int = 64) -> dict[str, float]:
-    """{val/accuracy, val/always_mode}: the detectors' exact answers on `samples`, and always the most common one."""
+    """The detectors' exact answers on `samples` against always giving the most common one: overall
+    (`val/accuracy`, `val/always_mode`) and per task (`val/accuracy/<first phrasing>`, `val/always_mode/<...>`)."""
     device = stage.detectors.proj.weight.device
     offsets = tasks.offsets
-    right = n = 0
+    task_of = tasks.task_of()
+    right: Counter = Counter()
     counts: dict[int, Counter] = {}
     stage.eval()
     with torch.no_grad():
         for k in range(0, len(samples), chunk):
-            part = [(s, tasks.labels(s)) for s in samples[k : k + chunk]]
+            part = [(s, tasks.labels(s, task_of)) for s in samples[k : k + chunk]]
             part = [(s, lab) for s, lab in part if lab]
             if not part:
                 continue
@@ -222,11 +264,17 @@ def detector_accuracy(stage: VisionStage, samples, pixels, tasks: DetectorTasks,
             with autocast(device, cfg.bf16):
                 logits = stage(px, n_images)
             rows, qs, ts = zip(*[(r, q, t) for r, (_, lab) in enumerate(part) for q, t in lab])
-            _, got = detector_loss(logits, *(torch.tensor(v, device=device) for v in (rows, qs, ts)), offsets)
-            right += int(got)
-            n += len(rows)
-            for q, t in zip(qs, ts):
+            z = _pair_logits(logits, torch.tensor(rows, device=device), torch.tensor(qs, device=device), offsets)
+            hit = (z.argmax(dim=1).cpu() == torch.tensor(ts)).tolist()
+            for q, t, h in zip(qs, ts, hit):
+                right[q] += h
                 counts.setdefault(q, Counter())[t] += 1
     stage.train()
-    mode = sum(c.most_common(1)[0][1] for c in counts.values())
-    return {"val/accuracy": right / max(n, 1), "val/always_mode": mode / max(n, 1)}
+    n = sum(sum(c.values()) for c in counts.values())
+    out = {"val/accuracy": sum(right.values()) / max(n, 1),
+           "val/always_mode": sum(c.most_common(1)[0][1] for c in counts.values()) / max(n, 1)}
+    for q in sorted(counts):
+        m = sum(counts[q].values())
+        out[f"val/accuracy/{tasks.questions[q][0]}"] = right[q] / m
+        out[f"val/always_mode/{tasks.questions[q][0]}"] = counts[q].most_common(1)[0][1] / m
+    return out
