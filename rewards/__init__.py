@@ -1,12 +1,13 @@
-"""Output parsing, the four GRPO rewards and the planning metrics. numpy + shapely only: no torch."""
+"""Output parsing, the four GRPO rewards (and an optional collision term) and the planning metrics. numpy + shapely only: no torch."""
 
 from .cli import IdReport, match_predictions, read_predictions, score_predictions
-from .metrics import COLLISION_MODES, PROTOCOLS, planning_metrics
+from .metrics import COLLISION_MODES, PROTOCOLS, planning_metrics, step_collisions
 from .parse import STATUSES, Parsed, parse_many, parse_output, points_array
 from .rewards import (
     ABLATIONS,
     COMPONENTS,
     RewardConfig,
+    collision_penalty,
     compute_rewards,
     format_reward,
     meta_action_reward,
@@ -17,7 +18,7 @@ from .rewards import (
 
 __all__ = [
     "ABLATIONS", "COLLISION_MODES", "COMPONENTS", "IdReport", "PROTOCOLS", "Parsed", "RewardConfig", "STATUSES",
-    "compute_rewards", "format_reward", "match_predictions", "meta_action_reward", "parse_many", "parse_meta_action",
+    "collision_penalty", "compute_rewards", "format_reward", "match_predictions", "meta_action_reward", "parse_many", "parse_meta_action",
     "parse_output", "planning_metrics", "points_array", "read_predictions", "repetition_penalty",
-    "score_predictions", "trajectory_reward",
+    "score_predictions", "step_collisions", "trajectory_reward",
 ]

@@ -153,6 +153,19 @@ def _reduce(per_step: np.ndarray, protocol: str) -> dict[str, float | None]:
     return out
 
 
+def step_collisions(pred: np.ndarray, samples: Sequence[PlanningSample], protocol: str = "stp3",
+                    collision: str = "grid", gt: np.ndarray | None = None) -> np.ndarray:
+    """pred [B, 6, 2] (finite) -> [B, 6] bool: the ego box at step t overlaps an agent of the protocol's categories
+    while the GT ego box at t does not (a step where the GT already overlaps an agent cannot count). The future
+    mask is not applied."""
+    if collision not in COLLISION_MODES:
+        raise ValueError(f"collision mode {collision!r} is not one of {list(COLLISION_MODES)}")
+    gt = gt_arrays(samples)[0] if gt is None else gt
+    boxes, present = agent_arrays(samples, protocol_categories(protocol))
+    collide = grid_collisions if collision == "grid" else polygon_collisions
+    return collide(pred, boxes, present) & ~collide(gt, boxes, present)
+
+
 def planning_metrics(
     pred: np.ndarray,
     pred_ok: np.ndarray,
@@ -167,17 +180,14 @@ def planning_metrics(
     """
     if collision not in COLLISION_MODES:
         raise ValueError(f"collision mode {collision!r} is not one of {list(COLLISION_MODES)}")
-    cats = protocol_categories(protocol)
+    protocol_categories(protocol)  # a bad protocol name fails here, before any work
     pred = np.asarray(pred, dtype=np.float64).reshape(len(samples), N_FUTURE, 2)
     pred_ok = np.asarray(pred_ok, dtype=bool).reshape(len(samples))
     gt, mask = gt_arrays(samples)
     counted = mask & pred_ok[:, None]  # [B, 6]
     pred = np.where(pred_ok[:, None, None], pred, gt)  # failed rows are never counted; keep them finite
     l2 = np.hypot(*(pred - gt).transpose(2, 0, 1))  # [B, 6]
-    boxes, present = agent_arrays(samples, cats)
-    collide = grid_collisions if collision == "grid" else polygon_collisions
-    pred_hit, gt_hit = collide(pred, boxes, present), collide(gt, boxes, present)
-    col = pred_hit & ~gt_hit  # a step where the GT box already overlaps an agent cannot count as a collision
+    col = step_collisions(pred, samples, protocol, collision, gt)
     n_t = counted.sum(0)  # [6]
     with np.errstate(invalid="ignore", divide="ignore"):
         l2_t = np.where(n_t > 0, (l2 * counted).sum(0) / n_t, np.nan)

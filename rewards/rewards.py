@@ -4,6 +4,8 @@
     format       1 for exactly <think>...</think><trajectory>[6 points]</trajectory> (+ optional EOS), else 0
     meta_action  0.5 [lateral matches] + 0.5 [longitudinal matches]  in [0, 1]
     repetition   -(0.5 * repeated-sentence fraction + 0.5 * repeated-n-gram fraction)  in [-1, 0]
+and one that is not the paper's, off by default:
+    collision    -1 when the planned ego box hits an agent (ST-P3 grid test) at a valid step the GT does not, else 0
 The exact definitions, constants and sources are in rewards/README.md.
 """
 
@@ -18,10 +20,10 @@ import numpy as np
 from data.schema import LATERAL, LONGITUDINAL, PlanningSample
 from data.text import DECISION_PREFIX
 
-from .metrics import gt_arrays
+from .metrics import gt_arrays, step_collisions
 from .parse import Parsed, parse_output, points_array
 
-COMPONENTS = ("trajectory", "format", "repetition", "meta_action")
+COMPONENTS = ("trajectory", "format", "repetition", "meta_action", "collision")
 REPETITION_NGRAM = 4  # words; 4-grams ignore the short stock phrases any fluent text repeats
 REPETITION_MIN_WORDS = 3  # shorter sentences ("Go.") are not counted as steps
 DISTANCES = ("stacked", "mean")
@@ -141,18 +143,32 @@ def repetition_penalty(parsed: Sequence[Parsed | str], n: int = REPETITION_NGRAM
     return np.array([-repetition_score(p.think, n) for p in _as_parsed(parsed)], dtype=np.float64)
 
 
+def collision_penalty(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample],
+                      protocol: str = "stp3") -> np.ndarray:
+    """[B] in {-1, 0}: -1 when the planned ego box overlaps an agent of the protocol's categories at a valid future
+    step where the GT ego box does not (the ST-P3 grid test that the collision metric counts); 0 otherwise, and 0
+    when the output does not parse (format and trajectory already score that)."""
+    pts, ok = points_array(_as_parsed(parsed))
+    _, mask = gt_arrays(samples)
+    hit = step_collisions(pts, samples, protocol) & mask  # [B, 6]
+    return np.where(ok & hit.any(1), -1.0, 0.0)
+
+
 @dataclass
 class RewardConfig:
-    """Which components enter the GRPO reward and with what weight. Defaults: the paper's T+F+R+M, weight 1."""
+    """Which components enter the GRPO reward and with what weight. Defaults: the paper's T+F+R+M, weight 1, and the
+    collision term off."""
 
     trajectory: bool = True  # T: 2e^{-d}/(1+e^{-d})
     format: bool = True  # F: exact <think></think><trajectory></trajectory> structure
     repetition: bool = True  # R: penalty in [-1, 0] on repeated reasoning
     meta_action: bool = True  # M: 0.5 lateral + 0.5 longitudinal
+    collision: bool = False  # C (not the paper's): -1 when the plan hits an agent the GT does not
     w_trajectory: float = 1.0
     w_format: float = 1.0
     w_repetition: float = 1.0
     w_meta_action: float = 1.0
+    w_collision: float = 1.0
     distance: str = "stacked"  # 'stacked' (paper) | 'mean' (per-waypoint mean)
     require_think: bool = True  # False for no-CoT models: format wants the trajectory alone
     repetition_ngram: int = REPETITION_NGRAM  # n of the repeated-n-gram term
@@ -197,6 +213,7 @@ def compute_rewards(
         "format": format_reward(parsed, cfg.require_think),
         "repetition": repetition_penalty(parsed, cfg.repetition_ngram),
         "meta_action": meta_action_reward(parsed, samples),
+        "collision": collision_penalty(parsed, samples),
     }
     total = np.zeros(len(samples))
     for c, w in cfg.weights().items():

@@ -6,12 +6,13 @@ import math
 
 import numpy as np
 import pytest
-from test_rewards_helpers import sample
+from test_rewards_helpers import agent, sample
 
 from data.text import format_trajectory
 from rewards.rewards import (
     ABLATIONS,
     RewardConfig,
+    collision_penalty,
     compute_rewards,
     format_reward,
     meta_action_reward,
@@ -134,6 +135,31 @@ def test_repetition_bounds_and_monotone():
     # '.' inside a number does not end a sentence: otherwise "5 m ahead" would be a repeated step (score 1/6).
     # 11 words, 8 distinct 4-grams, 3 distinct sentences -> 0.
     assert repetition_score("2.5 m ahead. 3.5 m ahead. ok ok ok") == 0.0
+
+
+def test_collision_penalty_by_hand():
+    # A car parked in the ego lane (x 9 .. 13 m) the whole future. The GT stops short of it (x <= 6 m); a plan that
+    # keeps speed reaches it at steps 4, 5 and 6 (x 8, 10, 12 m: the ego box spans x - 1.25 .. x + 2.25).
+    car = agent("car", 4.0, 2.0, {t: (11.0, 0.0, 0.0) for t in range(6)})
+    stop = [(1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (4.0, 0.0), (5.0, 0.0), (6.0, 0.0)]
+    keep = [(2.0 * (t + 1), 0.0) for t in range(6)]
+    swerve = [(2.0 * (t + 1), 0.5 * (t + 1) ** 2) for t in range(6)]  # y 12.5 m at x 10: clear of the car
+    s = sample(future=stop, agents=[car])
+    masked = sample(future=stop, mask=[1, 1, 1, 0, 0, 0], agents=[car])  # the hits fall on unknown GT steps
+    on_car = sample(future=keep, agents=[car])  # the GT itself overlaps the car there: no plan is blamed
+    person = sample(future=stop, agents=[agent("pedestrian", 0.8, 0.8, {t: (11.0, 0.0, 0.0) for t in range(6)})])
+    texts = [traj_text(keep), traj_text(stop), traj_text(swerve), "no trajectory", traj_text(keep), traj_text(keep),
+             traj_text(keep)]
+    got = collision_penalty(texts, [s, s, s, s, masked, on_car, person])
+    assert got.tolist() == [-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]  # ST-P3 counts pedestrians too
+    assert collision_penalty([traj_text(keep)], [person], "uniad").tolist() == [0.0]  # vehicles only
+    total, comps = compute_rewards(texts[:2], [s, s], RewardConfig(collision=True, w_collision=2.0))
+    assert comps["collision"].tolist() == [-1.0, 0.0]
+    assert total.tolist() == pytest.approx((comps["trajectory"] + comps["format"] + comps["repetition"]
+                                            + comps["meta_action"] + 2.0 * comps["collision"]).tolist())
+    assert compute_rewards(texts[:1], [s])[0][0] == pytest.approx(compute_rewards(texts[:1], [s])[1]["trajectory"][0]
+                                                                   + 1.0 + comps["repetition"][0]
+                                                                   + comps["meta_action"][0])  # off by default
 
 
 def test_composite_weights_switches_and_ablations():

@@ -42,7 +42,10 @@ def test_score_predictions_by_hand():
     assert r["rewards"]["format"] == pytest.approx(2 / 3)
     assert r["rewards"]["meta_action"] == pytest.approx(2 / 3)
     assert r["rewards"]["repetition"] == 0.0
-    assert set(r["rewards"]) == {"trajectory", "format", "repetition", "meta_action", "total"}
+    assert r["rewards"]["collision"] == pytest.approx(-1 / 3)  # c hits its car; logged, not in the total (off)
+    total = sum(r["rewards"][k] for k in ("trajectory", "format", "repetition", "meta_action"))
+    assert r["rewards"]["total"] == pytest.approx(total)
+    assert set(r["rewards"]) == {"trajectory", "format", "repetition", "meta_action", "collision", "total"}
     pts = score_predictions(_samples(), [("a", GT), ("c", OFF)], protocol="uniad", collision="polygon")
     assert pts["parse_failures"] == 1 and set(pts["rewards"]) == {"trajectory"}  # 'b' missing
     assert pts["collision"]["3s"] == pytest.approx(50.0)
