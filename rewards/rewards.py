@@ -164,11 +164,11 @@ class RewardConfig:
     repetition: bool = True  # R: penalty in [-1, 0] on repeated reasoning
     meta_action: bool = True  # M: 0.5 lateral + 0.5 longitudinal
     collision: bool = False  # C (not the paper's): -1 when the plan hits an agent the GT does not
-    w_trajectory: float = 1.0
-    w_format: float = 1.0
-    w_repetition: float = 1.0
-    w_meta_action: float = 1.0
-    w_collision: float = 1.0
+    w_trajectory: float = 1.0  # weight of T in the total
+    w_format: float = 1.0  # weight of F in the total
+    w_repetition: float = 1.0  # weight of R in the total
+    w_meta_action: float = 1.0  # weight of M in the total
+    w_collision: float = 1.0  # weight of C in the total
     distance: str = "stacked"  # 'stacked' (paper) | 'mean' (per-waypoint mean)
     require_think: bool = True  # False for no-CoT models: format wants the trajectory alone
     repetition_ngram: int = REPETITION_NGRAM  # n of the repeated-n-gram term

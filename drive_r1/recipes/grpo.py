@@ -45,8 +45,9 @@ class GRPORecipe:
     cot: bool = True  # prompt for reasoning (<think>) before the trajectory; false for a no-CoT policy
     model: ModelSection = field(default_factory=ModelSection)  # model.init: the stage-2 SFT checkpoint
     data: DataSection = field(default_factory=DataSection)  # data.train: the prompts (planning samples)
-    rewards: RewardConfig = field(default_factory=RewardConfig)  # T / F / R / M switches and weights
-    train: GRPOConfig = field(default_factory=lambda: GRPOConfig(lr=1e-5, steps=50, prompts_per_step=16))
+    rewards: RewardConfig = field(default_factory=RewardConfig)  # T / F / R / M (+ optional C) switches and weights
+    train: GRPOConfig = field(default_factory=lambda: GRPOConfig(lr=1e-5, steps=50, prompts_per_step=16),
+                              metadata={"help": "the GRPO engine (grpo_core.config.GRPOConfig)"})
 
 
 def decode_completions(tok: Tokenizer, c: Completions) -> list[str]:

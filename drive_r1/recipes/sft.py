@@ -59,7 +59,8 @@ class SFTRecipe:
     image_dropout: float = 0.0
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
-    train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10))
+    train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10),
+                             metadata={"help": "the SFT engine (grpo_core.config.SFTConfig)"})
 
     def validate(self) -> None:
         if self.stage not in STAGES:
