@@ -31,6 +31,9 @@ class SamplingParams:
     # When given, a step whose argmax is a number token writes the number token nearest the median of the model's
     # distribution over number tokens instead (`median_number_tokens`). None = plain argmax.
     number_values: torch.Tensor | None = None
+    # A `vlm.grammar.TokenGrammar`: every row's tokens are masked by its automaton state (state 0, free text, at
+    # the start). The log-probs are then those of the masked distribution. None = unconstrained.
+    grammar: Any = None
 
 
 @dataclass
@@ -223,9 +226,17 @@ def generate(
     check_every = 1 if dev.type == "cpu" else 8
     values = getattr(params, "number_values", None)
     numbers = number_table(values, dev) if params.greedy and values is not None else None
+    grammar = getattr(params, "grammar", None)
+    if grammar is not None:
+        grammar = grammar.to(dev)
+        state = torch.zeros(batch, dtype=torch.long, device=dev)
     steps = 0
     for t in range(new):
+        if grammar is not None:
+            logits = grammar.mask(logits, state)
         tok, logp = sample_tokens(logits, params, generator, numbers)
+        if grammar is not None:
+            state = grammar.advance(state, tok)
         alive = ~finished
         out[:, t] = torch.where(alive, tok, pad_id)
         out_logp[:, t] = torch.where(alive, logp, 0.0)

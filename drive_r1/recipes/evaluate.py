@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from data.cot import parse_decision
 from data.schema import PlanningSample, write_jsonl
-from data.text import TRAJ_OPEN, format_target
+from data.text import TRAJ_CLOSE, TRAJ_OPEN, format_target
 from drive_r1.recipes.common import (
     IMAGE_MODES,
     ImageStore,
@@ -38,6 +38,7 @@ from grpo_core.train_common import autocast
 from rewards import RewardConfig
 from rewards.cli import markdown_table, score_predictions
 from vlm import VLM, SamplingParams, Tokenizer, load_pretrained
+from vlm.grammar import TokenGrammar, trajectory_grammar
 
 
 def model_uses_cot(model_dir: str | Path) -> bool:
@@ -62,6 +63,19 @@ def given_cot_prefix(sample: PlanningSample, mode: str) -> str:
     return target[: target.index(TRAJ_OPEN) + len(TRAJ_OPEN)]
 
 
+def tokenizer_grammar(tok: Tokenizer) -> TokenGrammar:
+    """The `<trajectory>` block's token automaton (`vlm.grammar`) for this tokenizer. Both tags must be single tokens
+    (they are added tokens in this project's tokenizers); otherwise a ValueError says which is not."""
+    ids = {}
+    for tag in (TRAJ_OPEN, TRAJ_CLOSE):
+        try:
+            ids[tag] = tok.token_id(tag)
+        except KeyError:
+            raise ValueError(f"--constrain-trajectory needs {tag} as one token; this tokenizer splits it") from None
+    pieces = tok.decode_batch([[i] for i in range(tok.vocab_size)])
+    return trajectory_grammar(pieces, ids[TRAJ_OPEN], ids[TRAJ_CLOSE], stop_token_ids(tok))
+
+
 def generate_predictions(
     model: VLM,
     tok: Tokenizer,
@@ -75,6 +89,7 @@ def generate_predictions(
     bf16: bool = False,
     numbers: str = "argmax",
     given_cot: str | None = None,
+    constrain: bool = False,
 ) -> list[dict]:
     """Greedy completions as [{id, text}] in sample order. Under torchrun each rank generates a shard.
 
@@ -90,16 +105,22 @@ def generate_predictions(
     the tiny demo's models (200 val samples, ST-P3 L2 Avg, argmax -> median): no-CoT 1.28 -> 1.20 m, short CoT
     1.32 -> 1.25 m, CoT + GRPO 1.39 -> 1.31 m, but fast-and-slow 1.57 -> 1.71 m: x errors fell at every waypoint
     and y errors doubled. Token by token, the median of a lateral offset's fraction is pulled from a peak at "00"
-    towards 50 hundredths, so it is not the default."""
+    towards 50 hundredths, so it is not the default.
+    constrain: decode the `<trajectory>` block under its grammar (`vlm.grammar`), so that every answer that reaches
+    `<trajectory>` within `max_new_tokens` writes six well-formed waypoints. Not the paper's decoding: it turns
+    syntax failures into plans, which are then scored."""
     if numbers not in NUMBER_MODES:
         raise ValueError(f"numbers must be one of {list(NUMBER_MODES)} (got {numbers!r})")
     if given_cot is not None and (given_cot not in GIVEN_COT or not cot):
         raise ValueError(f"given_cot must be one of {list(GIVEN_COT)}, for a CoT model (got {given_cot!r})")
+    if constrain and given_cot is not None:
+        raise ValueError("constrain and given_cot do not go together: the given prefix already opens the trajectory")
     rank, world = (env.rank, env.world_size) if env is not None else (0, 1)
     mine = list(range(rank, len(samples), world))
     images = ImageStore(image_size_of(model))
     params = SamplingParams(max_new_tokens=max_new_tokens, greedy=True, stop_token_ids=stop_token_ids(tok),
-                            number_values=tok.number_values() if numbers == "median" else None)
+                            number_values=tok.number_values() if numbers == "median" else None,
+                            grammar=tokenizer_grammar(tok) if constrain else None)
     out: dict[int, str] = {}
     model.eval()
     bar = tqdm(total=len(mine), desc=desc, unit="sample", disable=rank != 0, leave=False)
@@ -140,6 +161,7 @@ def evaluate(
     bf16: bool = False,
     numbers: str = "argmax",
     given_cot: str | None = None,
+    constrain: bool = False,
 ) -> dict[str, dict]:
     """{variant: score dict} for variants in {'image', 'no_image'}; predictions and scores written under `out`."""
     samples = model_and_samples(model_dir, data, limit)
@@ -151,7 +173,7 @@ def evaluate(
         t0 = time.perf_counter()
         mode = "real" if variant == "image" else image_mode
         preds = generate_predictions(model, tok, samples, cot, mode, batch_size, max_new_tokens, env, f"eval {variant}",
-                                     bf16, numbers, given_cot)
+                                     bf16, numbers, given_cot, constrain)
         reward_cfg = RewardConfig(require_think=cot)  # a no-CoT model's format is the trajectory alone
         results[variant] = score_predictions(samples, preds, protocol, collision, reward_cfg)
         reasoning = reasoning_accuracy(samples, preds) if cot else None
@@ -227,12 +249,17 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--given-cot", choices=GIVEN_COT,
                     help="write each sample's reference CoT of this mode into the answer and let the model write only "
                          "the waypoints: the plan it would make if its reasoning were right (CoT models only)")
+    ap.add_argument("--constrain-trajectory", action="store_true",
+                    help="decode the <trajectory> block under its grammar, so that it always parses (not the paper's "
+                         "decoding; the reasoning before it stays free)")
     ap.add_argument("--json", action="store_true", help="print the scores as one JSON object on the last line")
     args = ap.parse_args(argv)
+    if args.constrain_trajectory and args.given_cot:
+        ap.error("--constrain-trajectory and --given-cot do not go together")
     variants = ["image", "no_image"] if args.both else (["no_image"] if args.no_image else ["image"])
     results = evaluate(args.model, args.data, args.out, variants, args.protocol, args.collision, args.image_mode,
                        args.batch_size, args.max_new_tokens, args.limit, bf16=args.bf16, numbers=args.numbers,
-                       given_cot=args.given_cot)
+                       given_cot=args.given_cot, constrain=args.constrain_trajectory)
     if not rank_zero():
         return 0
     for v in variants:

@@ -1,0 +1,121 @@
+"""The `<trajectory>` grammar: the character automaton against the format writer and the parser, the token
+automaton over a hand vocabulary, and constrained sampling from a random model, every output checked by the
+independent parser (`rewards.parse.parse_output`)."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+import torch
+from vlm_testlib import tiny_tokenizer
+
+from data.text import TRAJ_CLOSE, TRAJ_OPEN, format_trajectory
+from drive_r1.recipes.common import stop_token_ids
+from drive_r1.recipes.evaluate import tokenizer_grammar
+from rewards.parse import parse_output
+from vlm import VLM, VLMPrompt, encode_prompt, preset
+from vlm.grammar import FREE, trajectory_grammar, waypoint_automaton
+from vlm.sampler import SamplingParams
+
+
+def _accepts(text: str) -> bool:
+    trans, start, accept = waypoint_automaton()
+    cur = start
+    for ch in text:
+        cur = trans.get((cur, ch))
+        if cur is None:
+            return False
+    return cur == accept
+
+
+def test_automaton_accepts_what_the_writer_writes_and_nothing_malformed():
+    rng = random.Random(0)
+    for _ in range(200):
+        pts = [(rng.uniform(-999, 999), rng.uniform(-60, 60)) for _ in range(6)]
+        body = format_trajectory(pts)[len(TRAJ_OPEN) : -len(TRAJ_CLOSE)]
+        assert _accepts(body), body
+    good = "[(6.12, -0.19), (13.19, -0.43), (19.19, -1.43), (27.41, -2.43), (34.43, -2.43), (34.00, 0.00)]"
+    assert _accepts(good)
+    for bad in [
+        good.replace("(34.00, 0.00)", "(34.00)"),  # a point without its y (seen in the 21-min demo's long CoT)
+        good.replace("27.41", "27.29.00"),
+        good.replace(", (34.00, 0.00)", ""),  # five points
+        good.replace("]", ", (1.00, 1.00)]"),  # seven
+        good.replace("6.12", "6.1"),  # one decimal
+        good.replace("6.12", "1006.12"),  # four integer digits: past the parser's 1000 m
+        good.replace("-0.19", "--0.19"),
+        good[:-1],  # unclosed
+    ]:
+        assert not _accepts(bad), bad
+
+
+# A hand vocabulary: specials, then pieces that split the list in different places.
+PIECES = ["<pad>", TRAJ_OPEN, TRAJ_CLOSE, "<|im_end|>", "[(", "[", "(", "6", ".", "12", "1", "2", ",", ", ", " -",
+          "-", "0", "),", ")", " (", ")]", "]", " ", "x", "00", ".5", "123", "1234", "a.b"]
+
+
+def test_token_automaton_over_a_hand_vocabulary():
+    g = trajectory_grammar(PIECES, 1, 2, stop_ids=[3, 0])
+    ids = {p: i for i, p in enumerate(PIECES)}
+    assert bool(g.allowed[FREE].all())  # free text: everything
+    state = g.advance(torch.tensor([FREE]), torch.tensor([1]))  # <trajectory>
+    allowed = {PIECES[i] for i in g.allowed[state[0]].nonzero()[:, 0].tolist()}
+    assert allowed == {"[(", "["}
+    # Walk a valid list token by token; at each step the next token must be allowed.
+    body = ["[(", "6", ".", "12", ", ", "-", "0", ".", "12", "),"] + [" (", "1", ".", "00", ",", " -", "1", ".",
+                                                                       "12", "),"] * 4
+    body += [" (", "123", ".", "00", ", ", "0", ".", "00", ")]"]
+    for piece in body:
+        i = ids[piece]
+        assert bool(g.allowed[state[0], i]), piece
+        state = g.advance(state, torch.tensor([i]))
+    assert {PIECES[i] for i in g.allowed[state[0]].nonzero()[:, 0].tolist()} == {TRAJ_CLOSE}
+    state = g.advance(state, torch.tensor([2]))
+    assert set(g.allowed[state[0]].nonzero()[:, 0].tolist()) == {0, 3}  # only a stop token after it
+    # Never allowed inside the list: text, a four-digit integer, a token with a letter.
+    inside = g.allowed[1:-2]
+    for piece in ("x", "1234", "a.b", "<pad>", TRAJ_OPEN):
+        assert not bool(inside[:, ids[piece]].any()), piece
+
+
+def test_a_dead_end_is_pruned():
+    # Without a lone ")" or "]" (only "),", ")]" ... here: only "),"), the sixth point could never close: the
+    # automaton must forbid everything that leads there rather than strand a row.
+    pieces = ["<pad>", TRAJ_OPEN, TRAJ_CLOSE, "[(", "1", ".", "00", ", ", "),", " ("]
+    with pytest.raises(ValueError, match="cannot write the waypoint list"):
+        trajectory_grammar(pieces, 1, 2, stop_ids=[0])
+
+
+def _model(seed: int = 0):
+    tok = tiny_tokenizer()
+    cfg = preset("micro", vocab_size=tok.vocab_size)
+    cfg.img_context_token_id, cfg.pad_token_id = tok.img_context_id, tok.pad_id
+    torch.manual_seed(seed)
+    return VLM(cfg).init_weights(std=0.1).eval(), tok
+
+
+def test_constrained_sampling_from_a_random_model_always_parses():
+    model, tok = _model()
+    g = tokenizer_grammar(tok)
+    open_id = tok.token_id(TRAJ_OPEN)
+    g.allowed[FREE] = False  # test only: force the block to open at once, so that every row is constrained
+    g.allowed[FREE, open_id] = True
+    ids = encode_prompt(tok, [{"role": "user", "content": "plan the next three seconds"}], 0)
+    ctx = model.prepare([VLMPrompt(ids, None), VLMPrompt(ids[:-3], None)])
+    stops = stop_token_ids(tok)
+    free = model.generate(ctx, 8, SamplingParams(max_new_tokens=80, temperature=1.0, stop_token_ids=stops),
+                          torch.Generator().manual_seed(0))
+    texts = tok.decode_batch(free.ids.tolist())
+    assert not any(parse_output(t).status == "ok" for t in texts)  # unconstrained, a random model writes noise
+    # The list is at most 1 + 6 * 18 + 5 * 2 + 1 = 120 characters, so the block with its two tags is at most 122
+    # tokens, whatever the model does.
+    params = SamplingParams(max_new_tokens=122, temperature=1.0, stop_token_ids=stops, grammar=g)
+    out = model.generate(ctx, 8, params, torch.Generator().manual_seed(0))
+    assert bool(out.finished.all())
+    for row, n in zip(out.ids.tolist(), out.lengths.tolist()):
+        text = tok.decode(row[:n])
+        assert text.startswith(TRAJ_OPEN) and text.endswith(TRAJ_CLOSE), text
+        p = parse_output(text)
+        assert p.status == "ok" and p.exact, text
+    assert out.logprobs[out.mask].isfinite().all()
