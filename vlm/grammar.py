@@ -103,7 +103,7 @@ def trajectory_grammar(pieces: Sequence[str], open_id: int, close_id: int, stop_
     closed, n_states = n_char, n_char + 1  # after </trajectory>: only a stop token
     vocab = len(pieces)
     allowed = torch.zeros(n_states, vocab, dtype=torch.bool)
-    step = torch.zeros(n_states, vocab, dtype=torch.int16)  # S is about 130: int16 keeps a 151k vocab at 40 MB
+    step = torch.zeros(n_states, vocab, dtype=torch.int16)  # S is about 123: int16 keeps a 151k vocab at 37 MB
     allowed[FREE] = True
     step[FREE, open_id] = start
     candidates = [i for i, p in enumerate(pieces) if p and set(p) <= ALPHABET and i not in (open_id, close_id)]
