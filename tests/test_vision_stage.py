@@ -54,6 +54,17 @@ def test_detector_tasks_merge_phrasings_not_facts():
     assert apart.questions == (("Bend?",), ("Car?",), ("Light?",), ("Ped?",), ("Signal?",))
 
 
+def test_token_detectors_init_from_their_seed_not_the_global_generator():
+    # torch's global generator starts from a fresh seed in every process; stage 0 was not reproducible until the
+    # detectors drew from their own (two micro pipeline runs differed from the first stage-0 step).
+    torch.manual_seed(1)
+    a = TokenDetectors(hidden=8, n_classes=3, seed=5).proj.weight
+    torch.manual_seed(2)
+    b = TokenDetectors(hidden=8, n_classes=3, seed=5).proj.weight
+    c = TokenDetectors(hidden=8, n_classes=3, seed=6).proj.weight
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
 def test_token_detectors_take_the_maximum_over_tokens():
     det = TokenDetectors(hidden=3, n_classes=2)
     with torch.no_grad():

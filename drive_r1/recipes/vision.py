@@ -117,11 +117,12 @@ def detector_tasks(samples: Sequence[PlanningSample], max_answers: int = 32, min
 class TokenDetectors(nn.Module):
     """One linear detector per answer on every image token; a sample's logit is the maximum over its tokens."""
 
-    def __init__(self, hidden: int, n_classes: int) -> None:
+    def __init__(self, hidden: int, n_classes: int, seed: int = 0) -> None:
         super().__init__()
         self.proj = nn.Linear(hidden, n_classes)
-        nn.init.normal_(self.proj.weight, 0.0, 0.02)
-        nn.init.zeros_(self.proj.bias)
+        with torch.no_grad():  # from its own generator: torch's global one is seeded afresh in every process
+            self.proj.weight.normal_(0.0, 0.02, generator=torch.Generator().manual_seed(seed))
+            self.proj.bias.zero_()
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens [B, T, H] (all image tokens of a sample, cameras concatenated) -> logits [B, C]."""
@@ -155,13 +156,13 @@ def detector_loss(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Ten
 class VisionStage(nn.Module):
     """What stage 0 trains: the VLM's vision encoder and projector (shared, not copied) and the detectors."""
 
-    def __init__(self, model: VLM, n_classes: int) -> None:
+    def __init__(self, model: VLM, n_classes: int, seed: int = 0) -> None:
         super().__init__()
         if model.vision_model is None:
             raise ValueError("stage = 'vision' needs a model with a vision encoder")
         self.vision_model = model.vision_model
         self.mlp1 = model.mlp1
-        self.detectors = TokenDetectors(model.cfg.lm.hidden_size, n_classes)
+        self.detectors = TokenDetectors(model.cfg.lm.hidden_size, n_classes, seed)
         self._model = [model]  # not a submodule: the LM stays out of the optimizer and the checkpoint
 
     def forward(self, pixel_values: torch.Tensor, n_images: int) -> torch.Tensor:
@@ -190,7 +191,7 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     lm_grad = [p.requires_grad for p in model.language_model.parameters()]
     for p in model.language_model.parameters():
         p.requires_grad_(False)
-    stage = VisionStage(model, tasks.offsets[-1]).to(model.output_embedding().device)
+    stage = VisionStage(model, tasks.offsets[-1], cfg.seed).to(model.output_embedding().device)
     device = model.output_embedding().device
     params = trainable_params(stage)
     optimizer = build_optimizer(stage, cfg)
