@@ -178,9 +178,6 @@ def planning_metrics(
     -> {"l2": {1s, 2s, 3s, avg} m, "collision": {...} %, "l2_per_step": [6], "collision_per_step": [6],
         "counted_per_step": [6] ints, "failures": int}
     """
-    if collision not in COLLISION_MODES:
-        raise ValueError(f"collision mode {collision!r} is not one of {list(COLLISION_MODES)}")
-    protocol_categories(protocol)  # a bad protocol name fails here, before any work
     pred = np.asarray(pred, dtype=np.float64).reshape(len(samples), N_FUTURE, 2)
     pred_ok = np.asarray(pred_ok, dtype=bool).reshape(len(samples))
     gt, mask = gt_arrays(samples)

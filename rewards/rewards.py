@@ -203,7 +203,8 @@ ABLATIONS = {
 def compute_rewards(
     texts: Sequence[str | Parsed], samples: Sequence[PlanningSample], cfg: RewardConfig | None = None
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """-> (total [B], {component: [B]}). Every component is computed (for logging); disabled ones weigh 0."""
+    """-> (total [B], {component: [B]}). The paper's four are always computed (for logging; disabled ones weigh 0);
+    the collision term only when it is enabled, since it runs the collision test again."""
     cfg = cfg or RewardConfig()
     if len(texts) != len(samples):
         raise ValueError(f"compute_rewards: {len(texts)} completions but {len(samples)} samples")
@@ -213,8 +214,9 @@ def compute_rewards(
         "format": format_reward(parsed, cfg.require_think),
         "repetition": repetition_penalty(parsed, cfg.repetition_ngram),
         "meta_action": meta_action_reward(parsed, samples),
-        "collision": collision_penalty(parsed, samples),
     }
+    if cfg.collision:
+        comps["collision"] = collision_penalty(parsed, samples)
     total = np.zeros(len(samples))
     for c, w in cfg.weights().items():
         if w:

@@ -160,6 +160,7 @@ def test_collision_penalty_by_hand():
     assert compute_rewards(texts[:1], [s])[0][0] == pytest.approx(compute_rewards(texts[:1], [s])[1]["trajectory"][0]
                                                                    + 1.0 + comps["repetition"][0]
                                                                    + comps["meta_action"][0])  # off by default
+    assert "collision" not in compute_rewards(texts[:1], [s])[1]  # and not computed then: it costs a collision test
 
 
 def test_composite_weights_switches_and_ablations():

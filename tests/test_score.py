@@ -11,6 +11,7 @@ from test_rewards_helpers import agent, sample
 from data.schema import write_jsonl
 from data.text import format_trajectory
 from drive_r1.cli import main as drive_r1
+from rewards import RewardConfig
 from rewards.cli import read_predictions, score_predictions
 
 GT = [(2.0 * (t + 1), 0.0) for t in range(6)]
@@ -42,10 +43,12 @@ def test_score_predictions_by_hand():
     assert r["rewards"]["format"] == pytest.approx(2 / 3)
     assert r["rewards"]["meta_action"] == pytest.approx(2 / 3)
     assert r["rewards"]["repetition"] == 0.0
-    assert r["rewards"]["collision"] == pytest.approx(-1 / 3)  # c hits its car; logged, not in the total (off)
     total = sum(r["rewards"][k] for k in ("trajectory", "format", "repetition", "meta_action"))
     assert r["rewards"]["total"] == pytest.approx(total)
-    assert set(r["rewards"]) == {"trajectory", "format", "repetition", "meta_action", "collision", "total"}
+    assert set(r["rewards"]) == {"trajectory", "format", "repetition", "meta_action", "total"}
+    with_c = score_predictions(_samples(), preds, reward_config=RewardConfig(collision=True))["rewards"]
+    assert with_c["collision"] == pytest.approx(-1 / 3)  # c hits its car at every step; a and the failure do not
+    assert with_c["total"] == pytest.approx(total - 1 / 3)
     pts = score_predictions(_samples(), [("a", GT), ("c", OFF)], protocol="uniad", collision="polygon")
     assert pts["parse_failures"] == 1 and set(pts["rewards"]) == {"trajectory"}  # 'b' missing
     assert pts["collision"]["3s"] == pytest.approx(50.0)
