@@ -52,6 +52,8 @@ class PipelineConfig:
     eval_limit: int = 0  # evaluate on the first N val samples (0 = all)
     eval_batch_size: int = 50  # prompts per generation batch in eval
     eval_max_new_tokens: int = 256  # generation budget per val sample
+    eval_constrain: bool = False  # decode every <trajectory> block under its grammar (`drive-r1 eval
+    # --constrain-trajectory`): every row then parses and is scored on the same scenes; not the paper's decoding
     fast_slow_limit: int = 0  # score only the first N training scenes for the fast-and-slow split (0 = all)
     bf16: bool = True  # generate under bfloat16 autocast in fast-slow and eval (AMX CPUs: about 2x faster)
     parallel: int = 2  # independent single-process steps run side by side, one thread each (1 = one by one)
@@ -202,7 +204,8 @@ class Pipeline:
                                           str(self.runs / "eval" / name), "--limit", str(self.cfg.eval_limit),
                                           "--batch-size", str(self.cfg.eval_batch_size),
                                           "--max-new-tokens", str(self.cfg.eval_max_new_tokens)]
-                         + (["--bf16"] if self.cfg.bf16 else [])))
+                         + (["--bf16"] if self.cfg.bf16 else [])
+                         + (["--constrain-trajectory"] if self.cfg.eval_constrain else [])))
         if self.model("stage1").is_dir():
             jobs.append(("eval-qa stage1", ["eval-qa", "--model", str(self.model("stage1")), "--data",
                                             str(self.data_dir / "val.jsonl"), "--out",

@@ -75,6 +75,24 @@ def test_without_baselines_only_the_fast_and_slow_row_follows(tmp_path):
     assert names == [["stage1"], ["nocot"], ["fast-slow"], ["cot_mix"]]
 
 
+@pytest.mark.parametrize("constrain", [False, True])
+def test_eval_constrain_reaches_every_planning_eval(tmp_path, monkeypatch, constrain):
+    import drive_r1.results
+
+    p = Pipeline("micro", tmp_path, 1)
+    p.cfg.eval_constrain = constrain
+    for name in ("nocot", "cot_mix", "grpo", "stage1"):
+        (tmp_path / name / "model").mkdir(parents=True)
+    jobs = []
+    p._run_parallel = lambda batch, distributed=True: jobs.extend(batch)
+    monkeypatch.setattr(drive_r1.results, "results_table", lambda *a, **k: "table")
+    p.eval()
+    evals = {name: args for name, args in jobs if args[0] == "eval"}
+    assert sorted(evals) == ["eval cot_mix", "eval grpo", "eval nocot"]
+    assert all(("--constrain-trajectory" in args) == constrain for args in evals.values())
+    assert all("--constrain-trajectory" not in args for name, args in jobs if args[0] == "eval-qa")
+
+
 def test_unknown_structure_is_a_one_line_error(tmp_path):
     with pytest.raises(SystemExit, match="stage2_from = 'nope'"):
         _plan(tmp_path, "nope")
