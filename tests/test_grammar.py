@@ -58,7 +58,7 @@ PIECES = ["<pad>", TRAJ_OPEN, TRAJ_CLOSE, "<|im_end|>", "[(", "[", "(", "6", "."
 def test_token_automaton_over_a_hand_vocabulary():
     g = trajectory_grammar(PIECES, 1, 2, stop_ids=[3, 0])
     ids = {p: i for i, p in enumerate(PIECES)}
-    assert bool(g.allowed[FREE].all())  # free text: everything
+    assert g.allowed[FREE].tolist() == [i != 2 for i in range(len(PIECES))]  # free text: all but </trajectory>
     state = g.advance(torch.tensor([FREE]), torch.tensor([1]))  # <trajectory>
     allowed = {PIECES[i] for i in g.allowed[state[0]].nonzero()[:, 0].tolist()}
     assert allowed == {"[(", "["}

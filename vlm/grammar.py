@@ -8,7 +8,7 @@ in is recorded. Decoding then costs one gather and one masked fill per step, for
     logits = logits.masked_fill(~allowed[state], -inf)      # allowed [S, V] bool, state [B] long
     state  = step[state, token]                              # step [S, V] int16
 
-State 0 is free text (everything allowed); the `<trajectory>` token moves a row into the automaton, the closing
+State 0 is free text (everything allowed but `</trajectory>`); the `<trajectory>` token moves a row into the automaton, the closing
 `]` to a state that allows only `</trajectory>`, and that token to one that allows only the stop tokens. Nothing
 before `<trajectory>` is constrained, so the reasoning is the model's own. Used by `drive-r1 eval
 --constrain-trajectory`; not in GRPO rollouts, whose log-probs must be those of the unmasked policy.
@@ -105,6 +105,7 @@ def trajectory_grammar(pieces: Sequence[str], open_id: int, close_id: int, stop_
     allowed = torch.zeros(n_states, vocab, dtype=torch.bool)
     step = torch.zeros(n_states, vocab, dtype=torch.int16)  # S is about 123: int16 keeps a 151k vocab at 37 MB
     allowed[FREE] = True
+    allowed[FREE, close_id] = False  # no `</trajectory>` before `<trajectory>` (a stop token: it would end the row)
     step[FREE, open_id] = start
     candidates = [i for i, p in enumerate(pieces) if p and set(p) <= ALPHABET and i not in (open_id, close_id)]
     for s in range(1, n_char):
