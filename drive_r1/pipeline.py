@@ -234,7 +234,8 @@ STEPS = ("data", "train-sft", "train-grpo", "eval", "demo")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m drive_r1.pipeline", description=__doc__.split("\n\n")[0])
     ap.add_argument("step", choices=STEPS)
-    ap.add_argument("--preset", default="tiny-vision", help="configs/PRESET/ holds the step configs (default tiny-vision)")
+    ap.add_argument("--preset", default="tiny-vision",
+                    help="configs/PRESET/ holds the step configs (default tiny-vision)")
     ap.add_argument("--runs", help="run directory (default runs/PRESET)")
     ap.add_argument("--nproc", type=int, default=int(os.environ.get("NPROC", "1")),
                     help="processes per step (torchrun) for training and eval (default 1)")

@@ -1,4 +1,6 @@
-"""Output parsing, the four GRPO rewards (and an optional collision term) and the planning metrics. numpy + shapely only: no torch."""
+"""Output parsing, the four GRPO rewards (and an optional collision term) and the planning metrics.
+
+numpy + shapely only: no torch."""
 
 from .cli import IdReport, match_predictions, read_predictions, score_predictions
 from .metrics import COLLISION_MODES, PROTOCOLS, planning_metrics, step_collisions
@@ -18,7 +20,7 @@ from .rewards import (
 
 __all__ = [
     "ABLATIONS", "COLLISION_MODES", "COMPONENTS", "IdReport", "PROTOCOLS", "Parsed", "RewardConfig", "STATUSES",
-    "collision_penalty", "compute_rewards", "format_reward", "match_predictions", "meta_action_reward", "parse_many", "parse_meta_action",
-    "parse_output", "planning_metrics", "points_array", "read_predictions", "repetition_penalty",
+    "collision_penalty", "compute_rewards", "format_reward", "match_predictions", "meta_action_reward", "parse_many",
+    "parse_meta_action", "parse_output", "planning_metrics", "points_array", "read_predictions", "repetition_penalty",
     "score_predictions", "step_collisions", "trajectory_reward",
 ]

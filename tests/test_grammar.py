@@ -80,8 +80,8 @@ def test_token_automaton_over_a_hand_vocabulary():
 
 
 def test_a_dead_end_is_pruned():
-    # Without a lone ")" or "]" (only "),", ")]" ... here: only "),"), the sixth point could never close: the
-    # automaton must forbid everything that leads there rather than strand a row.
+    # This vocabulary has "),", but no ")", ")]" or "]": the sixth point can never close. Pruning then forbids every
+    # path towards it, back to the start, and building the grammar is an error rather than a stranded row.
     pieces = ["<pad>", TRAJ_OPEN, TRAJ_CLOSE, "[(", "1", ".", "00", ", ", "),", " ("]
     with pytest.raises(ValueError, match="cannot write the waypoint list"):
         trajectory_grammar(pieces, 1, 2, stop_ids=[0])

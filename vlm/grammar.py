@@ -8,8 +8,9 @@ in is recorded. Decoding then costs one gather and one masked fill per step, for
     logits = logits.masked_fill(~allowed[state], -inf)      # allowed [S, V] bool, state [B] long
     state  = step[state, token]                              # step [S, V] int16
 
-State 0 is free text (everything allowed but `</trajectory>`); the `<trajectory>` token moves a row into the automaton, the closing
-`]` to a state that allows only `</trajectory>`, and that token to one that allows only the stop tokens. Nothing
+State 0 is free text (everything allowed but `</trajectory>`); the `<trajectory>` token moves a row into the
+automaton, the closing `]` to a state that allows only `</trajectory>`, and that token to one that allows only the
+stop tokens. Nothing
 before `<trajectory>` is constrained, so the reasoning is the model's own. Used by `drive-r1 eval
 --constrain-trajectory`; not in GRPO rollouts, whose log-probs must be those of the unmasked policy.
 """

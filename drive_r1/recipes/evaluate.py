@@ -118,13 +118,13 @@ def generate_predictions(
     rank, world = (env.rank, env.world_size) if env is not None else (0, 1)
     mine = list(range(rank, len(samples), world))
     images = ImageStore(image_size_of(model))
+    device = model.output_embedding().device
+    grammar = tokenizer_grammar(tok).to(device) if constrain else None  # on the device once, not once per batch
     params = SamplingParams(max_new_tokens=max_new_tokens, greedy=True, stop_token_ids=stop_token_ids(tok),
-                            number_values=tok.number_values() if numbers == "median" else None,
-                            grammar=tokenizer_grammar(tok) if constrain else None)
+                            number_values=tok.number_values() if numbers == "median" else None, grammar=grammar)
     out: dict[int, str] = {}
     model.eval()
     bar = tqdm(total=len(mine), desc=desc, unit="sample", disable=rank != 0, leave=False)
-    device = model.output_embedding().device
     with torch.no_grad(), autocast(device, bf16):
         for lo in range(0, len(mine), batch_size):
             idx = mine[lo : lo + batch_size]

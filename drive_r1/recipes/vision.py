@@ -3,9 +3,10 @@
 `drive-r1 train sft` with `stage = "vision"`. Not a step of the paper, which starts from a pretrained InternVL2: it
 stands in for the pretraining a released InternViT brings. Every question of the training QA with a small answer
 set (at most `max_answers` distinct answers, asked at least `min_count` times; its phrasings merged) becomes a
-classification task, and one linear detector per answer scores every image token; a question's logits are the maximum over the
-sample's image tokens (all cameras). The ViT and its projector (`mlp1`) train; the LM does not. The detectors are
-thrown away afterwards: what stays is a vision encoder whose tokens say "a braking vehicle is here".
+classification task, and one linear detector per answer scores every image token; a question's logits are the
+maximum over the sample's image tokens (all cameras). The ViT and its projector (`mlp1`) train; the LM does not.
+The detectors are thrown away afterwards: what stays is a vision encoder whose tokens say "a braking vehicle is
+here".
 
 Why a maximum over tokens: it makes each fact a feature of the token where it is seen, which the LM can then find by
 content, as it finds a red light. Pooling by mean or by a learnt attention query left the ViT reading only the light
