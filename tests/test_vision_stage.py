@@ -10,7 +10,7 @@ from PIL import Image
 
 from data.schema import PlanningSample
 from drive_r1.recipes.common import ImageStore, ModelSection, build_or_load
-from drive_r1.recipes.vision import TokenDetectors, detector_loss, detector_tasks, vision_train
+from drive_r1.recipes.vision import TokenDetectors, balance_weights, detector_loss, detector_tasks, vision_train
 from grpo_core.config import SFTConfig
 from grpo_core.dist import init_distributed
 
@@ -90,6 +90,20 @@ def test_detector_loss_matches_a_slow_reference():
         ref_right += int(int(z.argmax()) == t - offsets[q])
     assert math.isclose(float(loss), ref_loss, rel_tol=1e-5)
     assert int(right) == ref_right
+    w = torch.rand(9, generator=g) + 0.5
+    weighted, right_w = detector_loss(logits, rows, qs, ts, offsets, w)
+    ref_w = sum(-float(w[t]) * float(torch.log_softmax(logits[r, offsets[q] : offsets[q + 1]], 0)[t - offsets[q]])
+                for r, q, t in zip(rows.tolist(), qs.tolist(), ts.tolist()))
+    assert math.isclose(float(weighted), ref_w, rel_tol=1e-5) and int(right_w) == ref_right
+
+
+def test_balance_weights_by_hand():
+    counts, offsets = [90, 10, 50, 50, 0], [0, 2, 5]  # task 0: 90 / 10; task 1: 50 / 50 and an answer never seen
+    assert balance_weights(counts, offsets, 0.0).tolist() == [1.0, 1.0, 1.0, 1.0, 0.0]
+    # power 1: n * w is the same for every answer of a task, and the task's pairs keep their total weight
+    assert torch.allclose(balance_weights(counts, offsets, 1.0), torch.tensor([50 / 90, 5.0, 1.0, 1.0, 0.0]))
+    # power 0.5: w ~ [1 / sqrt(90), 1 / sqrt(10)], scaled so 90 w0 + 10 w1 = 100: [5 / 6, 5 / 2]
+    assert torch.allclose(balance_weights(counts, offsets, 0.5), torch.tensor([5 / 6, 2.5, 1.0, 1.0, 0.0]))
 
 
 @pytest.fixture(scope="module")

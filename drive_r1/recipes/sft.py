@@ -57,6 +57,9 @@ class SFTRecipe:
     # images; a model trained from scratch has not, and a blank image would then measure its robustness to an
     # unseen input rather than how much it relies on what it sees. 0 turns it off.
     image_dropout: float = 0.0
+    # Stage 0 only: weigh each answer's loss by (its count in the training QA)^-vision_balance within its question,
+    # so rare facts (a pedestrian in the road, a blocked lane) are not drowned by "no". 0: plain cross-entropy.
+    vision_balance: float = 0.0
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
     train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10),
@@ -69,6 +72,8 @@ class SFTRecipe:
             raise ValueError(f"target {self.target!r} is not one of {list(TARGETS)}")
         if not 0.0 <= self.image_dropout <= 1.0:
             raise ValueError(f"image_dropout must be in [0, 1], got {self.image_dropout}")
+        if not 0.0 <= self.vision_balance <= 1.0:
+            raise ValueError(f"vision_balance must be in [0, 1], got {self.vision_balance}")
 
 
 def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple[DrivePrompt, list[int]]]:
@@ -114,7 +119,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
         if not tasks.questions:
             raise ConfigError(f"{recipe.data.train}: no QA question with a small answer set for stage 'vision'")
         images = ImageStore(image_size_of(model))
-        history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val)
+        history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance)
     else:
         examples = build_examples(recipe, samples, tok, model)
         history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
@@ -133,7 +138,8 @@ def main(argv: list[str]) -> int:
               f"train detector accuracy {100 * last['train/accuracy']:.1f}%{seen}; model in {recipe.out}/model")
         for key in sorted(k for k in last if k.startswith("val/accuracy/")):
             q = key[len("val/accuracy/"):]
-            print(f"  {100 * last[key]:5.1f}% (always-mode {100 * last['val/always_mode/' + q]:5.1f}%)  {q}")
+            print(f"  {100 * last[key]:5.1f}% (always-mode {100 * last['val/always_mode/' + q]:5.1f}%, mean recall "
+                  f"{100 * last['val/balanced/' + q]:5.1f}%)  {q}")
     elif rank_zero() and history:
         what = "qa" if recipe.stage == "qa" else f"plan/{recipe.target}"
         print(f"sft {what}: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> "

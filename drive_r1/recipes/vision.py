@@ -142,16 +142,33 @@ def _pair_logits(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tens
 
 
 def detector_loss(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tensor, targets: torch.Tensor,
-                  offsets: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Summed cross-entropy of each (sample, task) pair over that task's classes only, and the count of pairs whose
-    arg-max is right.
+                  offsets: Sequence[int], class_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Summed cross-entropy of each (sample, task) pair over that task's classes only (each pair weighted by
+    `class_weight` [C] of its target when given), and the count of pairs whose arg-max is right.
 
     logits [B, C] flat over all tasks' classes; rows, questions, targets [P]: the pair's sample row, task index and
     flat target class; offsets [Q + 1] from DetectorTasks.offsets."""
     z = _pair_logits(logits, rows, questions, offsets)  # [P, C]
-    loss = nn.functional.cross_entropy(z, targets, reduction="sum")
+    ce = nn.functional.cross_entropy(z, targets, reduction="none")  # [P]
+    loss = (ce * class_weight[targets]).sum() if class_weight is not None else ce.sum()
     right = (z.argmax(dim=1) == targets).sum()
     return loss, right
+
+
+def balance_weights(counts: Sequence[int], offsets: Sequence[int], power: float) -> torch.Tensor:
+    """[C] float32 per-class loss weights, count^-power within each task, scaled so that the task's pairs keep their
+    total weight (a task's mean weight per pair stays 1). power 0: every weight 1; power 1: every answer of a task
+    weighs as much in total as every other. Answers never seen get weight 0 (no pair has them).
+
+    Why: most facts are rare (a pedestrian in the road in 8 % of scenes, a blocked lane in 17 %). Unweighted, 300
+    stage-0 steps answered "no" for both as often as the always-mode rate (91.5 % and 82.8 %): the ViT read neither."""
+    n = torch.as_tensor(counts, dtype=torch.float64)
+    w = torch.where(n > 0, n.clamp(min=1.0) ** -power, torch.zeros_like(n))
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        tot = float((n[a:b] * w[a:b]).sum())
+        if tot > 0:
+            w[a:b] *= float(n[a:b].sum()) / tot
+    return w.float()
 
 
 class VisionStage(nn.Module):
@@ -173,8 +190,9 @@ class VisionStage(nn.Module):
 
 
 def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: DetectorTasks, cfg: SFTConfig,
-                 env: DistEnv, val: Sequence[PlanningSample] = ()) -> list[dict[str, float]]:
+                 env: DistEnv, val: Sequence[PlanningSample] = (), balance: float = 0.0) -> list[dict[str, float]]:
     """Train the vision encoder of `model` on the detector tasks. `pixels(sample)` gives [n_cameras, 3, S, S].
+    `balance`: the power of `balance_weights` (0: plain cross-entropy).
 
     Returns the per-step metrics (reduced over ranks); with `val`, the last step's metrics also hold the detector
     accuracy on it (`val/accuracy`) and the always-most-common-answer rate (`val/always_mode`)."""
@@ -200,6 +218,8 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     run = start_run(env, cfg, stage, optimizer, scheduler, None)
     lo, hi = shard_range(cfg.batch_size, env)
     offsets = tasks.offsets
+    counts = Counter(t for _, lab in labelled for _, t in lab)
+    class_weight = balance_weights([counts[c] for c in range(offsets[-1])], offsets, balance).to(device)
     history: list[dict[str, float]] = []
 
     def batch(items):
@@ -221,7 +241,7 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
             px, rows, qs, ts = batch(items[k : k + cfg.micro_batch_size])
             with autocast(device, cfg.bf16):
                 logits = stage(px, n_images)
-            loss, right = detector_loss(logits, rows, qs, ts, offsets)
+            loss, right = detector_loss(logits, rows, qs, ts, offsets, class_weight)
             (loss / n_pairs).backward()
             loss_sum += float(loss.detach())
             right_sum += float(right)
@@ -249,11 +269,13 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
 def detector_accuracy(stage: VisionStage, samples, pixels, tasks: DetectorTasks, n_images: int, cfg: SFTConfig,
                       chunk: int = 64) -> dict[str, float]:
     """The detectors' exact answers on `samples` against always giving the most common one: overall
-    (`val/accuracy`, `val/always_mode`) and per task (`val/accuracy/<first phrasing>`, `val/always_mode/<...>`)."""
+    (`val/accuracy`, `val/always_mode`) and per task (`val/accuracy/<first phrasing>`, `val/always_mode/<...>`, and
+    `val/balanced/<...>`, the mean recall over the task's answers)."""
     device = stage.detectors.proj.weight.device
     offsets = tasks.offsets
     task_of = tasks.task_of()
     right: Counter = Counter()
+    right_cls: Counter = Counter()  # (task, class) -> right
     counts: dict[int, Counter] = {}
     stage.eval()
     with torch.no_grad():
@@ -270,6 +292,7 @@ def detector_accuracy(stage: VisionStage, samples, pixels, tasks: DetectorTasks,
             hit = (z.argmax(dim=1).cpu() == torch.tensor(ts)).tolist()
             for q, t, h in zip(qs, ts, hit):
                 right[q] += h
+                right_cls[q, t] += h
                 counts.setdefault(q, Counter())[t] += 1
     stage.train()
     n = sum(sum(c.values()) for c in counts.values())
@@ -279,4 +302,6 @@ def detector_accuracy(stage: VisionStage, samples, pixels, tasks: DetectorTasks,
         m = sum(counts[q].values())
         out[f"val/accuracy/{tasks.questions[q][0]}"] = right[q] / m
         out[f"val/always_mode/{tasks.questions[q][0]}"] = counts[q].most_common(1)[0][1] / m
+        # mean recall over the answers seen: always giving one answer of K scores 1 / K here
+        out[f"val/balanced/{tasks.questions[q][0]}"] = sum(right_cls[q, t] / c for t, c in counts[q].items()) / len(counts[q])
     return out
