@@ -2,8 +2,9 @@
 
 The long CoT walks the five domains in order, one labelled sentence each (LONG_LABELS), and ends with the decision
 line from `data.text.format_decision`. The short CoT is one sentence naming the decisive cue plus the decision line.
-Both say the visual fact the decision hinges on ("the light ahead is red"), so the text is right only when the image
-was read. Phrasings are drawn with the caller's seeded generator, so a seed fixes the text.
+Both say the visual fact the decision hinges on ("the traffic light shows red"), in one fixed phrasing per cue
+(CUE_TEMPLATES), so the text is right only when the image was read. The other sentences' phrasings are drawn with the
+caller's seeded generator, so a seed fixes the text.
 """
 
 from __future__ import annotations
@@ -59,55 +60,60 @@ def _pick(rng: np.random.Generator, options: list[str]) -> str:
     return options[int(rng.integers(len(options)))]
 
 
-# The cue sentence's grammar: family -> its phrasings. `_cue_sentence` draws from it and `parse_decision` reads it
-# back, so a generated CoT can be checked against the reference one for naming the same cue
-# (`drive_r1.recipes.evaluate.reasoning_accuracy`).
+# The cue sentence's grammar: family -> its phrasings. `_cue_sentence` writes the first one and `parse_decision`
+# reads them all back, so a generated CoT can be checked against the reference one for naming the same cue
+# (`drive_r1.recipes.evaluate.reasoning_accuracy`). "the light ahead is red" and "a red light is ahead" read alike.
+#
+# One phrasing per family, and no two families open alike: a small model that has not yet learnt to tie the cue to
+# the image writes its CoT like an n-gram model and blends phrasings that share words. With generator 1.1, which drew
+# a phrasing at random, the demo's short-only row wrote "The light ahead is ahead" for 19 of 200 val scenes and "The
+# car is ahead in my lane" for 10, and named the reference's cue in 29 % of them. With the first phrasing only, the
+# same probe and steps named it in 42 % (long only: 24 -> 48 %). The other phrasings are the ones generator 1.1 also
+# wrote; its data still scores.
 CUE_TEMPLATES: dict[str, list[str]] = {
-    "light": ["the light ahead is {state}", "the traffic light shows {state}", "a {state} light is ahead"],
+    "light": ["the traffic light shows {state}", "the light ahead is {state}", "a {state} light is ahead"],
     "turn": ["the light is {state} for my {command} turn"],
     "pedestrian": ["a pedestrian is crossing {side}", "a pedestrian is in the road {side}"],
     "pedestrian_leaving": ["a pedestrian ahead is leaving my path"],
     "pedestrian_clear": ["a pedestrian {side} is clear of my path"],
     "blocked": ["a stopped {category} blocks my lane", "my lane is blocked by a stopped {category}"],
     "lead_brake": ["the {category} ahead is braking", "the {category} ahead shows brake lights"],
-    "lead_follow": ["a {category} is ahead in my lane", "I am following a {category}"],
+    "lead_follow": ["I am following a {category}", "a {category} is ahead in my lane"],
     "curve": ["the road bends {bend} ahead", "a {bend} bend is ahead"],
     "command_change": ["the {command} lane is free for the requested change"],
-    "free": ["the road ahead is clear", "nothing blocks my lane"],
+    "free": ["nothing blocks my lane", "the road ahead is clear"],
 }
 LIGHT_CUES = ("red_light", "red_wait", "yellow_stop", "yellow_go", "green_light", "green_start", "turn")
 
 
-def _say(family: str, rng: np.random.Generator, **slots: str) -> str:
-    options = CUE_TEMPLATES[family]
-    text = options[0] if len(options) == 1 else _pick(rng, options)
-    return text.format(**slots)
+def _say(family: str, **slots: str) -> str:
+    return CUE_TEMPLATES[family][0].format(**slots)
 
 
-def _cue_sentence(f: dict[str, Any], rng: np.random.Generator) -> str:
+def _cue_sentence(f: dict[str, Any]) -> str:
     """The decisive visual fact, stated plainly (a phrasing of CUE_TEMPLATES)."""
     cue, light, ped, lead, blk = f["cue"], f["light"], f["pedestrian"], f["lead"], f["blocked"]
     if light is not None and cue in LIGHT_CUES:
         if cue == "turn":
-            return _say("turn", rng, state=light["state"], command=f["command"].lower())
-        return _say("light", rng, state=light["state"])
+            return _say("turn", state=light["state"], command=f["command"].lower())
+        return _say("light", state=light["state"])
     if cue == "pedestrian" and ped is not None:
-        return _say("pedestrian", rng, side=ped["side"])
+        return _say("pedestrian", side=ped["side"])
     if cue == "pedestrian_clear" and ped is not None:
         if ped["side"] == "in the ego lane":
-            return _say("pedestrian_leaving", rng)
-        return _say("pedestrian_clear", rng, side=ped["side"])
+            return _say("pedestrian_leaving")
+        return _say("pedestrian_clear", side=ped["side"])
     if cue.startswith("blocked") and blk is not None:
-        return _say("blocked", rng, category=blk["category"].replace("_", " "))
+        return _say("blocked", category=blk["category"].replace("_", " "))
     if cue == "lead_brake" and lead is not None:
-        return _say("lead_brake", rng, category=lead["category"])
+        return _say("lead_brake", category=lead["category"])
     if cue == "lead_follow" and lead is not None:
-        return _say("lead_follow", rng, category=lead["category"])
+        return _say("lead_follow", category=lead["category"])
     if cue == "curve":
-        return _say("curve", rng, bend=f["bend"])
+        return _say("curve", bend=f["bend"])
     if cue == "command_change":
-        return _say("command_change", rng, command=f["command"].lower())
-    return _say("free", rng)
+        return _say("command_change", command=f["command"].lower())
+    return _say("free")
 
 
 def _template_regex(template: str) -> re.Pattern:
@@ -209,7 +215,7 @@ def _targets(f: dict[str, Any]) -> str:
 def long_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
     """Five labelled domain sentences in LONG_LABELS order, then the decision line."""
     know = _pick(rng, KNOWLEDGE[f["cue"]])
-    cue = _cue_sentence(f, rng)
+    cue = _cue_sentence(f)
     decide = f"{cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}."
     body = [know, _elements(f, rng), _graph(f), _targets(f), decide]
     return " ".join(f"{label} {text}" for label, text in zip(LONG_LABELS, body)) + " " + format_decision(
@@ -217,7 +223,7 @@ def long_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
 
 
 def short_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
-    cue = _cue_sentence(f, rng)
+    cue = _cue_sentence(f)
     return f"{cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}. {format_decision(f['meta_action'])}"
 
 

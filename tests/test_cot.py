@@ -101,14 +101,34 @@ def test_phrasings_vary_but_a_seed_fixes_them(items):
     light_qs = {x["q"] for it in items for x in it.sample.qa if "colour" in x["q"] or "signal" in x["q"]
                 or "red, yellow" in x["q"]}
     assert len(light_qs) >= 3
-    shorts = {it.sample.cot["short"] for it in items if it.facts["cue"] == "red_light"}
-    assert len(shorts) >= 3
     f = items[0].facts
     a = (long_cot(f, np.random.default_rng(5)), short_cot(f, np.random.default_rng(5)),
          qa_pairs(f, np.random.default_rng(5)))
     b = (long_cot(f, np.random.default_rng(5)), short_cot(f, np.random.default_rng(5)),
          qa_pairs(f, np.random.default_rng(5)))
     assert a == b
+
+
+def test_one_phrasing_per_cue_and_no_two_cues_open_alike(items):
+    # A small model blends phrasings that share words ("The light ahead is ahead"); the generator writes the first
+    # phrasing of each family, and the families' openings (first two words, slots filled) never coincide. The
+    # three pedestrian families name the same object and count as one here.
+    from data.cot import CUE_TEMPLATES, _template_regex, parse_decision
+
+    openings: dict[str, set[str]] = {}
+    for it in items:
+        for mode in ("short", "long"):
+            text = it.sample.cot[mode]
+            (fam, *_), _ = parse_decision(text)
+            clause = text[text.rfind(LONG_LABELS[-1]) + len(LONG_LABELS[-1]):] if mode == "long" else text
+            clause = clause.strip().split(", so I ")[0]
+            assert _template_regex(CUE_TEMPLATES[fam][0]).fullmatch(clause), (fam, clause)
+            group = "pedestrian" if fam.startswith("pedestrian") else fam
+            openings.setdefault(group, set()).add(" ".join(clause.lower().split()[:2]))
+    assert len(openings) >= 8, openings
+    for a in openings:
+        for b in openings:
+            assert a == b or not openings[a] & openings[b], (a, b, openings[a] & openings[b])
 
 
 def test_parse_decision_reads_the_cue_back_from_either_cot(items):

@@ -16,7 +16,7 @@ from ..schema import PlanningSample
 from .generate import WorldSample, generate
 from .render import CAMERAS, render_cameras
 
-GENERATOR_VERSION = "1.1.0"  # 1.1: BEV zoomed in sideways, larger light cues; one QA set for all
+GENERATOR_VERSION = "1.2.0"  # 1.1: BEV zoomed in sideways, larger light cues; one QA set for all. 1.2: one phrasing per cue
 SPLIT_IDS = {"train": 0, "val": 1}  # separate random streams, so val never repeats a train scene
 
 
