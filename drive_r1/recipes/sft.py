@@ -56,10 +56,10 @@ class SFTRecipe:
     # Fraction of planning examples shown blank images. A VLM pretrained on text has seen prompts without
     # images; a model trained from scratch has not, and a blank image would then measure its robustness to an
     # unseen input rather than how much it relies on what it sees. 0 turns it off.
-    image_dropout: float = 0.0
+    image_dropout: float = 0.0  # stage plan: fraction of examples shown blank images (0 = off)
     # Stage 0 only: weigh each answer's loss by (its count in the training QA)^-vision_balance within its question,
     # so rare facts (a pedestrian in the road, a blocked lane) are not drowned by "no". 0: plain cross-entropy.
-    vision_balance: float = 0.0
+    vision_balance: float = 0.0  # stage vision: answer loss weight (its count)^-vision_balance per question; 0 = off
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
     train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10),

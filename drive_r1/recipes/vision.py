@@ -142,7 +142,8 @@ def _pair_logits(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tens
 
 
 def detector_loss(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tensor, targets: torch.Tensor,
-                  offsets: Sequence[int], class_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  offsets: Sequence[int],
+                  class_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Summed cross-entropy of each (sample, task) pair over that task's classes only (each pair weighted by
     `class_weight` [C] of its target when given), and the count of pairs whose arg-max is right.
 
@@ -303,5 +304,6 @@ def detector_accuracy(stage: VisionStage, samples, pixels, tasks: DetectorTasks,
         out[f"val/accuracy/{tasks.questions[q][0]}"] = right[q] / m
         out[f"val/always_mode/{tasks.questions[q][0]}"] = counts[q].most_common(1)[0][1] / m
         # mean recall over the answers seen: always giving one answer of K scores 1 / K here
-        out[f"val/balanced/{tasks.questions[q][0]}"] = sum(right_cls[q, t] / c for t, c in counts[q].items()) / len(counts[q])
+        recall = [right_cls[q, t] / c for t, c in counts[q].items()]
+        out[f"val/balanced/{tasks.questions[q][0]}"] = sum(recall) / len(recall)
     return out
