@@ -58,6 +58,8 @@ class PipelineConfig:
     bf16: bool = True  # generate under bfloat16 autocast in fast-slow and eval (AMX CPUs: about 2x faster)
     parallel: int = 2  # independent single-process steps run side by side, one thread each (1 = one by one)
     viz_samples: int = 4  # sample pictures written by the demo
+    seed: int = 0  # every training step's train.seed (data order, sampling) and the fresh model's model.init_seed;
+    # the world (data.seed) stays, so runs with different seeds are scored on the same val scenes
 
 
 class Pipeline:
@@ -123,8 +125,9 @@ class Pipeline:
 
     def _train_args(self, name: str, kind: str, config: str, sets: list[str]) -> tuple[str, list[str]]:
         args = ["train", kind, "--config", str(self.configs / config), "--set", f"out={self.runs / name}"]
+        sets = [f"train.seed={self.cfg.seed}", f"model.init_seed={self.cfg.seed}"] + list(sets)
         if kind == "sft" and name != "stage0":
-            sets = list(sets) + self.frozen
+            sets = sets + self.frozen
         for s in sets:
             args += ["--set", s]
         return name, args

@@ -8,9 +8,10 @@ import pytest
 from drive_r1.pipeline import Pipeline
 
 
-def _plan(tmp_path, stage2_from: str, baselines: bool = True, vision: bool = False) -> list[list[tuple[str, dict]]]:
+def _plan(tmp_path, stage2_from: str, baselines: bool = True, vision: bool = False,
+          seed: int = 0) -> list[list[tuple[str, dict]]]:
     p = Pipeline("micro", tmp_path, 1)
-    p.cfg.stage2_from, p.cfg.baselines, p.cfg.vision_pretrain = stage2_from, baselines, vision
+    p.cfg.stage2_from, p.cfg.baselines, p.cfg.vision_pretrain, p.cfg.seed = stage2_from, baselines, vision, seed
     batches = []
 
     def record(jobs, distributed=True):
@@ -68,6 +69,16 @@ def test_vision_pretrain_puts_stage0_first_and_freezes_the_vit_after_it(tmp_path
     assert all(rows[n]["model.freeze_vision"] == "true" for n in trained)
     plain = {n: s for b in _plan(tmp_path, structure) for n, s in b}
     assert "stage0" not in plain and not any("model.freeze_vision" in s for s in plain.values())
+
+
+def test_seed_reaches_every_training_step_and_not_the_world(tmp_path):
+    rows = {n: s for b in _plan(tmp_path, "probe", vision=True, seed=3) for n, s in b}
+    trained = [n for n in rows if n != "fast-slow"]
+    assert len(trained) == 7
+    assert all(rows[n]["train.seed"] == "3" and rows[n]["model.init_seed"] == "3" for n in trained)
+    assert not any("data.seed" in s for s in rows.values())
+    default = {n: s for b in _plan(tmp_path, "probe") for n, s in b}
+    assert all(default[n]["train.seed"] == "0" for n in default if n != "fast-slow")
 
 
 def test_without_baselines_only_the_fast_and_slow_row_follows(tmp_path):
