@@ -188,7 +188,9 @@ def test_reasoning_accuracy_by_hand():
              # s3 has no prediction
              {"id": "s4", "text": "<think>The road ahead is clear, so I keep speed.</think>"}]
     r = reasoning_accuracy(samples, preds)
-    assert r == {"n": 4, "cue": 2 / 4, "decision": 1 / 4}
+    assert r == {"n": 4, "cue": 2 / 4, "decision": 1 / 4,  # s1 names the family with the wrong vehicle
+                 "said": {"curve": {"curve": 1}, "free": {"none": 1}, "lead_follow": {"lead_follow": 1},
+                          "light": {"light": 1}}}
     assert reasoning_accuracy(samples[4:], preds) is None
 
 

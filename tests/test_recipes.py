@@ -142,7 +142,10 @@ def test_eval_given_cot_writes_the_reference_reasoning_and_the_model_the_waypoin
         assert r["text"].startswith(prefix) and len(r["text"]) > len(prefix)  # then the model's own tokens
     # the reasoning it was given names the reference's cue and action in every sample
     scores = json.loads((tmp_path / "e" / "scores.json").read_text())
-    assert scores["image"]["reasoning"] == {"n": 4, "cue": 1.0, "decision": 1.0}
+    r = scores["image"]["reasoning"]
+    assert (r["n"], r["cue"], r["decision"]) == (4, 1.0, 1.0)
+    assert all(list(said) == [fam] for fam, said in r["said"].items())  # every family said as itself
+    assert sum(c for said in r["said"].values() for c in said.values()) == 4
 
 
 def test_eval_given_cot_on_a_no_cot_model_is_a_one_line_error(world, tmp_path):

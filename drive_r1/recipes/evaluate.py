@@ -194,23 +194,32 @@ def evaluate(
 def reasoning_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict]) -> dict | None:
     """How often a CoT's decision sentence names the reference's cue, and also its action.
 
-    {n, cue, decision}: n counts the samples whose reference CoT has a decision sentence in the built-in world's
-    grammar (`data.cot.parse_decision`); cue is the share of those whose prediction names the same cue with the same
-    facts ("the light ahead is red" and "a red light is ahead" are the same cue), decision the share that also
-    names the same action ("slow to a stop"). None when no reference parses (DriveLM text, say). It tells reasoning
-    errors from planning errors: a plan from the wrong cue is wrong for a reason L2 does not show."""
+    {n, cue, decision, said}: n counts the samples whose reference CoT has a decision sentence in the built-in
+    world's grammar (`data.cot.parse_decision`); cue is the share of those whose prediction names the same cue with
+    the same facts ("the light ahead is red" and "a red light is ahead" are the same cue), decision the share that
+    also names the same action ("slow to a stop"). said: {reference cue family: {predicted family: count}}, slots
+    aside ("none" where the prediction has no decision sentence), which shows what a model says when it cannot see
+    the cue. None when no reference parses (DriveLM text, say). It tells reasoning errors from planning errors: a
+    plan from the wrong cue is wrong for a reason L2 does not show."""
     text = {p["id"]: p["text"] for p in preds}
     n = cue = decision = 0
+    said: dict[str, dict[str, int]] = {}
     for s in samples:
         ref = parse_decision(s.cot.get("short") or s.cot.get("long") or "")
         if ref is None or ref[0][0] == "unparsed":
             continue
         n += 1
         got = parse_decision(text.get(s.id, ""))
+        row = said.setdefault(ref[0][0], {})
+        fam = "none" if got is None else got[0][0]
+        row[fam] = row.get(fam, 0) + 1
         if got is not None and got[0] == ref[0]:
             cue += 1
             decision += got[1] == ref[1]
-    return None if n == 0 else {"n": n, "cue": cue / n, "decision": decision / n}
+    if n == 0:
+        return None
+    said = {f: dict(sorted(row.items(), key=lambda kv: (-kv[1], kv[0]))) for f, row in sorted(said.items())}
+    return {"n": n, "cue": cue / n, "decision": decision / n, "said": said}
 
 
 def grounding_gap(with_image: dict, without: dict) -> dict[str, float | None]:
