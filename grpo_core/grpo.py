@@ -60,7 +60,8 @@ def _no_grad_logprobs(model: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig) ->
     with torch.no_grad(), autocast(b.ids.device, cfg.bf16):
         for sl in micro_slices(b.ids.shape[0], rows_per_micro(cfg)):
             out[sl] = policy_logprobs(
-                model, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk
+                model, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk,
+                b.allowed, None if b.states is None else b.states[sl]
             )[0]
     return out
 
@@ -81,7 +82,8 @@ def grpo_update(policy: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig, denom: 
             continue  # nothing to learn from these rows; grads stay as they are
         with autocast(device, cfg.bf16):
             logp, entropy = policy_logprobs(
-                policy, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk
+                policy, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk,
+                b.allowed, None if b.states is None else b.states[sl]
             )
         # mu == 1: the rollout policy is the current one, so old = logp.detach() and the ratio is exactly 1.
         old = logp.detach() if b.old_logp is None else b.old_logp[sl]
@@ -132,11 +134,14 @@ def grpo_train(
     cfg: GRPOConfig,
     env: DistEnv | None = None,
     ref_policy: Any | None = None,
+    grammar: Any = None,
 ) -> list[dict[str, float]]:
     """Train `policy` (a grpo_core.policy.Policy nn.Module, already on its device) with GRPO.
 
     prompts: opaque objects handed to `policy.prepare`; reward_fn(prompts, completions, group_size) ->
     (total [B], {component: [B]}). ref_policy: the frozen reference (default: a deep copy of the policy at start).
+    grammar: a token automaton (`SamplingParams.grammar`): rollouts are drawn under it, and the policy, old and
+    reference log-probs, the ratio and the KL are all those of the masked policies. None: the plain policy.
     Returns the per-step metrics (reduced over ranks; identical on every rank).
     """
     cfg.validate()
@@ -166,7 +171,7 @@ def grpo_train(
         policy.eval()
         with torch.no_grad(), autocast(device, cfg.bf16):
             ctx = policy.prepare(local)
-            batch = rollout(env, policy, ctx, local, reward_fn, cfg, run.step, sums)
+            batch = rollout(env, policy, ctx, local, reward_fn, cfg, run.step, sums, grammar)
         if reward_names is None:
             reward_names = [k[len("reward/") : -len(".n")] for k in sorted(sums.s) if k.startswith("reward/")
                             and k.endswith(".n") and k != "reward/total.n"]

@@ -3,6 +3,10 @@
 Only completion positions (mask True) are computed. Rows are processed `chunk` tokens at a time: each chunk's
 logits [chunk, V] live only inside the chunk, in forward and again in backward (recomputed), so peak memory is
 O(chunk * V) instead of O(B * T * V). log p = z[target] - logsumexp(z), with z = (h @ W^T) / temperature in fp32.
+
+With a token constraint (`allowed` [S, V] bool and each token's automaton state [N]), z is -inf wherever the state
+forbids a token, so the log-probs are those of the constrained policy, the one a grammar-masked sampler draws from
+(`vlm.grammar`). The mask rows are gathered per chunk as well: O(chunk * V) more, never [N, V].
 """
 
 from __future__ import annotations
@@ -16,23 +20,30 @@ def _logits(h: torch.Tensor, weight: torch.Tensor, temperature: float) -> torch.
     return z.to(torch.promote_types(z.dtype, torch.float32)) / temperature
 
 
+def _masked(z: torch.Tensor, allowed: torch.Tensor | None, states: torch.Tensor | None, s: int, chunk: int):
+    # z [n, V] -> z with the tokens its rows' states forbid at -inf (unchanged without a constraint)
+    if allowed is None:
+        return z
+    return z.masked_fill(~allowed[states[s : s + chunk]], float("-inf"))
+
+
 class _ChunkedTokenLogProb(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, h, weight, targets, temperature, chunk):  # h [N, H], weight [V, H], targets [N]
+    def forward(ctx, h, weight, targets, temperature, chunk, allowed, states):  # h [N, H], weight [V, H], targets [N]
         with torch.autocast(h.device.type, enabled=False):
             out_dtype = torch.promote_types(h.dtype, torch.float32)
             logp = torch.empty(h.shape[0], dtype=out_dtype, device=h.device)  # [N]
             entropy = torch.empty_like(logp)  # [N]
             lse = torch.empty_like(logp)  # [N]
             for s in range(0, h.shape[0], chunk):
-                z = _logits(h[s : s + chunk], weight, temperature)  # [n, V]
+                z = _masked(_logits(h[s : s + chunk], weight, temperature), allowed, states, s, chunk)  # [n, V]
                 lse_c = torch.logsumexp(z, dim=-1)  # [n]
                 lse[s : s + chunk] = lse_c
                 logp[s : s + chunk] = z.gather(1, targets[s : s + chunk, None]).squeeze(1) - lse_c
                 p = torch.exp(z - lse_c[:, None])
-                entropy[s : s + chunk] = lse_c - (p * z).sum(dim=-1)
+                entropy[s : s + chunk] = lse_c - (p * z.clamp(min=torch.finfo(z.dtype).min)).sum(dim=-1)
         ctx.save_for_backward(h, weight, targets, lse)
-        ctx.temperature, ctx.chunk = temperature, chunk
+        ctx.temperature, ctx.chunk, ctx.allowed, ctx.states = temperature, chunk, allowed, states
         ctx.mark_non_differentiable(entropy)
         return logp, entropy
 
@@ -45,7 +56,7 @@ class _ChunkedTokenLogProb(torch.autograd.Function):
         with torch.autocast(h.device.type, enabled=False):
             for s in range(0, h.shape[0], chunk):
                 hc, g = h[s : s + chunk], grad_logp[s : s + chunk]
-                z = _logits(hc, weight, t)  # [n, V]
+                z = _masked(_logits(hc, weight, t), ctx.allowed, ctx.states, s, chunk)  # [n, V]
                 # d logp / d z = onehot(target) - softmax(z); the 1/T comes from z = raw / T.
                 dz = torch.exp(z - lse[s : s + chunk, None]).mul_(-g[:, None])
                 dz.scatter_add_(1, targets[s : s + chunk, None], g[:, None])
@@ -54,7 +65,7 @@ class _ChunkedTokenLogProb(torch.autograd.Function):
                     grad_h[s : s + chunk] = (dz.to(h.dtype) @ weight.to(h.dtype)).to(h.dtype)
                 if grad_w is not None:
                     grad_w += dz.t() @ hc.to(dz.dtype)
-        return grad_h, (grad_w.to(weight.dtype) if grad_w is not None else None), None, None, None
+        return grad_h, (grad_w.to(weight.dtype) if grad_w is not None else None), None, None, None, None, None
 
 
 def token_logprobs(
@@ -63,15 +74,24 @@ def token_logprobs(
     targets: torch.Tensor,  # [N] long
     temperature: float = 1.0,
     chunk: int = 1024,
+    allowed: torch.Tensor | None = None,  # [S, V] bool: which tokens each automaton state allows
+    states: torch.Tensor | None = None,  # [N] long: the state each target token is drawn in
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """log softmax(h W^T / T)[target] per row and the entropy of that distribution: ([N] fp32, [N] fp32, no grad)."""
+    """log softmax(h W^T / T)[target] per row and the entropy of that distribution: ([N] fp32, [N] fp32, no grad).
+    With `allowed` and `states`, the softmax runs over the tokens the row's state allows only."""
     if hidden.ndim != 2 or targets.shape != hidden.shape[:1]:
         raise ValueError(f"hidden must be [N, H] and targets [N], got {tuple(hidden.shape)}, {tuple(targets.shape)}")
     if weight.ndim != 2 or weight.shape[1] != hidden.shape[1]:
         raise ValueError(f"weight must be [V, {hidden.shape[1]}], got {tuple(weight.shape)}")
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
-    return _ChunkedTokenLogProb.apply(hidden, weight, targets, float(temperature), int(chunk))
+    if (allowed is None) != (states is None):
+        raise ValueError("allowed and states go together")
+    if allowed is not None and (allowed.ndim != 2 or allowed.shape[1] != weight.shape[0]
+                                or states.shape != targets.shape):
+        raise ValueError(f"allowed must be [S, {weight.shape[0]}] and states [N], got {tuple(allowed.shape)}, "
+                         f"{tuple(states.shape)}")
+    return _ChunkedTokenLogProb.apply(hidden, weight, targets, float(temperature), int(chunk), allowed, states)
 
 
 def completion_logprobs(
@@ -81,13 +101,18 @@ def completion_logprobs(
     mask: torch.Tensor,  # [B, T] bool
     temperature: float = 1.0,
     chunk: int = 1024,
+    allowed: torch.Tensor | None = None,  # [S, V] bool
+    states: torch.Tensor | None = None,  # [B, T] long: each token's automaton state
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-token log-probs and entropies of the completion tokens: ([B, T] fp32, [B, T] fp32), 0 where mask is False."""
+    """Per-token log-probs and entropies of the completion tokens: ([B, T] fp32, [B, T] fp32), 0 where mask is False.
+    With `allowed` and `states`, under the constrained policy (`token_logprobs`)."""
     if hidden.shape[:2] != ids.shape or mask.shape != ids.shape:
         raise ValueError(
             f"hidden {tuple(hidden.shape)}, ids {tuple(ids.shape)} and mask {tuple(mask.shape)} must agree on [B, T]"
         )
-    logp_flat, ent_flat = token_logprobs(hidden[mask], weight, ids[mask], temperature, chunk)  # [N], [N]
+    flat_states = states[mask] if states is not None else None
+    logp_flat, ent_flat = token_logprobs(hidden[mask], weight, ids[mask], temperature, chunk, allowed,
+                                         flat_states)  # [N], [N]
     logp = hidden.new_zeros(ids.shape, dtype=logp_flat.dtype).masked_scatter(mask, logp_flat)
     entropy = hidden.new_zeros(ids.shape, dtype=ent_flat.dtype).masked_scatter(mask, ent_flat)
     return logp, entropy

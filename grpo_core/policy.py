@@ -20,6 +20,9 @@ class SamplingParams:
     top_k: int = 0  # 0 = off
     greedy: bool = False
     stop_token_ids: tuple[int, ...] = ()  # EOS and stop tokens; generation of a row ends on the first one
+    # A token automaton the policy's generate masks every row by (`vlm.grammar.TokenGrammar`: `allowed` [S, V] bool
+    # and `states(ids)` [B, Tc] long). grpo_core then computes every log-prob under the same mask.
+    grammar: Any = None
 
 
 @dataclass

@@ -33,6 +33,8 @@ class RolloutBatch:
     advantages: torch.Tensor  # [B] float32
     old_logp: torch.Tensor | None = None  # [B, Tc], only when mu > 1
     ref_logp: torch.Tensor | None = None  # [B, Tc], only when beta > 0
+    allowed: torch.Tensor | None = None  # [S, V] bool, with a grammar: the tokens each automaton state allows
+    states: torch.Tensor | None = None  # [B, Tc] long, with a grammar: the state each token was drawn in
 
 
 def _as_rewards(x: Any, n: int, what: str) -> torch.Tensor:
@@ -50,8 +52,11 @@ def policy_logprobs(
     gen_mask: torch.Tensor,  # [b, Tc] bool
     temperature: float,
     chunk: int,
+    allowed: torch.Tensor | None = None,  # [S, V] bool
+    states: torch.Tensor | None = None,  # [b, Tc] long
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-token log-probs and entropies [b, Tc] of `ids` under the policy at `temperature`; 0 off the mask.
+    With `allowed` and `states` (a grammar's), under the policy masked by it, the one the rollout sampled from.
 
     Columns after the last generated token of these rows are never run through the model.
     """
@@ -62,7 +67,8 @@ def policy_logprobs(
         return zeros, zeros.clone()
     t = int(cols.max()) + 1
     hidden = policy.completion_hidden(ctx, prompt_index, ids[:, :t], gen_mask[:, :t])  # [b, t, H]
-    lp, ent = completion_logprobs(hidden, weight, ids[:, :t], gen_mask[:, :t], temperature, chunk)
+    lp, ent = completion_logprobs(hidden, weight, ids[:, :t], gen_mask[:, :t], temperature, chunk, allowed,
+                                  None if states is None else states[:, :t])
     if t == ids.shape[1]:
         return lp, ent
     pad = (0, ids.shape[1] - t)
@@ -78,8 +84,11 @@ def rollout(
     cfg: GRPOConfig,
     step: int,
     sums: Sums,
+    grammar: Any = None,
 ) -> RolloutBatch:
-    """Sample, score and compute advantages for this rank's prompts. Adds reward/length metrics to `sums`."""
+    """Sample, score and compute advantages for this rank's prompts. Adds reward/length metrics to `sums`.
+    grammar: a token automaton (`SamplingParams.grammar`) the rollout is sampled under; the batch keeps each
+    token's state, so that every later log-prob pass masks it the same way."""
     g = cfg.group_size
     device = policy.output_embedding().device
     gen = torch.Generator(device=device).manual_seed(rank_seed(cfg.seed, step, env.rank))
@@ -89,6 +98,7 @@ def rollout(
         top_p=cfg.top_p,
         top_k=cfg.top_k,
         stop_token_ids=tuple(cfg.stop_token_ids),
+        grammar=grammar,
     )
     comp = policy.generate(ctx, g, params, gen)
     n = len(prompts) * g
@@ -120,10 +130,13 @@ def rollout(
     loss_mask = gen_mask
     if cfg.mask_truncated:
         loss_mask = gen_mask & comp.finished.bool().index_select(0, keep_dev)[:, None]
+    ids = comp.ids.index_select(0, keep_dev)
     return RolloutBatch(
         prompt_index=(keep // g).to(device),
-        ids=comp.ids.index_select(0, keep_dev),
+        ids=ids,
         gen_mask=gen_mask,
         loss_mask=loss_mask,
         advantages=adv.index_select(0, keep).to(device),
+        allowed=None if grammar is None else grammar.allowed.to(device),
+        states=None if grammar is None else grammar.states(ids),
     )

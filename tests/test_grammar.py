@@ -11,8 +11,7 @@ import torch
 from vlm_testlib import tiny_tokenizer
 
 from data.text import TRAJ_CLOSE, TRAJ_OPEN, format_trajectory
-from drive_r1.recipes.common import stop_token_ids
-from drive_r1.recipes.evaluate import tokenizer_grammar
+from drive_r1.recipes.common import stop_token_ids, tokenizer_grammar
 from rewards.parse import parse_output
 from vlm import VLM, VLMPrompt, encode_prompt, preset
 from vlm.grammar import FREE, trajectory_grammar, waypoint_automaton
@@ -119,3 +118,58 @@ def test_constrained_sampling_from_a_random_model_always_parses():
         p = parse_output(text)
         assert p.status == "ok" and p.exact, text
     assert out.logprobs[out.mask].isfinite().all()
+
+
+def _forced_block_grammar(tok):
+    g = tokenizer_grammar(tok)
+    g.allowed[FREE] = False  # test only: the block opens at once, so that every row is constrained
+    g.allowed[FREE, tok.token_id(TRAJ_OPEN)] = True
+    return g
+
+
+def test_grpo_log_probs_of_a_constrained_rollout_are_the_samplers():
+    # The rollout samples the grammar-masked policy; the engine must recompute exactly its log-probs (ratio 1 at
+    # the start, the KL against a masked reference), not the unmasked policy's.
+    from grpo_core.rollout import policy_logprobs
+
+    model, tok = _model(1)
+    g = _forced_block_grammar(tok)
+    ids = encode_prompt(tok, [{"role": "user", "content": "plan the next three seconds"}], 0)
+    ctx = model.prepare([VLMPrompt(ids, None), VLMPrompt(ids[:-2], None)])
+    params = SamplingParams(max_new_tokens=122, temperature=0.9, stop_token_ids=stop_token_ids(tok), grammar=g)
+    out = model.generate(ctx, 3, params, torch.Generator().manual_seed(0))
+    states = g.states(out.ids)
+    assert torch.equal(states[:, 0], torch.zeros(6, dtype=torch.long)) and bool((states[:, 1] > 0).all())
+    prompt_index = torch.arange(2).repeat_interleave(3)
+    with torch.no_grad():
+        masked, _ = policy_logprobs(model, ctx, prompt_index, out.ids, out.mask, 0.9, 16, g.allowed, states)
+        plain, _ = policy_logprobs(model, ctx, prompt_index, out.ids, out.mask, 0.9, 16)
+    assert (masked[out.mask] - out.logprobs[out.mask]).abs().max().item() < 1e-5
+    assert (plain[out.mask] - out.logprobs[out.mask]).abs().max().item() > 0.1  # the mask matters
+
+
+def test_constrained_grpo_trains_and_every_rollout_parses():
+    from grpo_core.config import GRPOConfig
+    from grpo_core.dist import init_distributed
+    from grpo_core.grpo import grpo_train
+
+    model, tok = _model(2)
+    g = _forced_block_grammar(tok)
+    prompts = [VLMPrompt(encode_prompt(tok, [{"role": "user", "content": f"plan {i}"}], 0), None) for i in range(4)]
+    seen = []
+
+    def reward_fn(_prompts, comp, group_size):
+        texts = tok.decode_batch([r[:n] for r, n in zip(comp.ids.tolist(), comp.lengths.tolist())])
+        seen.extend(parse_output(t).status for t in texts)
+        first_x = [float(parse_output(t).points[0, 0]) for t in texts]  # reward: a small first waypoint
+        return [-abs(x) for x in first_x], {}
+
+    cfg = GRPOConfig(steps=2, prompts_per_step=4, group_size=4, max_new_tokens=122, micro_batch_size=8, lr=1e-3,
+                     beta=0.04, mu=1, temperature=1.0, stop_token_ids=list(stop_token_ids(tok)), progress=False,
+                     warmup_steps=0)
+    history = grpo_train(model.train(), prompts, reward_fn, cfg, init_distributed("cpu"), grammar=g)
+    assert len(seen) == 32 and set(seen) == {"ok"}
+    assert all(torch.isfinite(torch.tensor(h["train/loss"])) for h in history)
+    # step 1 updates the policy once from where the reference is: the KL of the masked pair is exactly 0 (an
+    # unmasked reference pass would put it at the mass the grammar removes); step 2 has moved
+    assert history[0]["train/kl"] == 0.0 and history[1]["train/kl"] > 0.0

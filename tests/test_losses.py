@@ -175,6 +175,36 @@ def test_completion_logprobs_match_naive_log_softmax(chunk):
     assert torch.allclose(gh, rh, atol=1e-10) and torch.allclose(gw, rw, atol=1e-10)
 
 
+@pytest.mark.parametrize("chunk", [1, 4, 1000])
+def test_masked_completion_logprobs_match_a_naive_masked_softmax(chunk):
+    # A grammar-constrained policy: each token's state forbids some of the vocabulary (never the token drawn).
+    g = torch.Generator().manual_seed(3)
+    b, t, h, v, n_states = 3, 6, 8, 11, 4
+    hidden = torch.randn(b, t, h, generator=g, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(v, h, generator=g, dtype=torch.float64, requires_grad=True)
+    allowed = torch.rand(n_states, v, generator=g) < 0.5
+    allowed[0] = True  # state 0 allows everything, as free text does
+    states = torch.randint(0, n_states, (b, t), generator=g)
+    ids = torch.stack([torch.multinomial(allowed[s].double(), 1, generator=g).squeeze(-1) for s in states.view(-1)])
+    ids = ids.view(b, t)
+    mask = torch.arange(t)[None] < torch.tensor([6, 3, 5])[:, None]
+    lp, ent = completion_logprobs(hidden, weight, ids, mask, 0.8, chunk, allowed, states)
+    logits = ((hidden @ weight.t()) / 0.8).masked_fill(~allowed[states], float("-inf"))  # [b, t, v]
+    ref = torch.log_softmax(logits, dim=-1)
+    ref_lp = ref.gather(-1, ids[..., None]).squeeze(-1)
+    ref_ent = -(ref.exp() * ref.masked_fill(~allowed[states], 0.0)).sum(-1)
+    assert torch.allclose(lp[mask], ref_lp[mask], atol=1e-12) and (lp[~mask] == 0).all()
+    assert torch.allclose(ent[mask], ref_ent[mask], atol=1e-12) and ent.isfinite().all()
+    plain, _ = completion_logprobs(hidden, weight, ids, mask, 0.8, chunk)
+    assert (lp[mask] > plain[mask] + 1e-6).any()  # the mask moved mass onto the allowed tokens
+    w = torch.randn(b, t, generator=g, dtype=torch.float64)
+    gh, gw = torch.autograd.grad((lp * w).sum(), (hidden, weight))
+    rh, rw = torch.autograd.grad((torch.where(mask, ref_lp, 0.0) * w).sum(), (hidden, weight))
+    assert torch.allclose(gh, rh, atol=1e-10) and torch.allclose(gw, rw, atol=1e-10)
+    with pytest.raises(ValueError, match="go together"):
+        token_logprobs(hidden[0].detach(), weight.detach(), ids[0], 1.0, 4, allowed, None)
+
+
 def test_token_logprobs_gradcheck_and_fp32_dtype():
     g = torch.Generator().manual_seed(2)
     h = torch.randn(6, 4, generator=g, dtype=torch.float64, requires_grad=True)

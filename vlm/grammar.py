@@ -12,7 +12,9 @@ State 0 is free text (everything allowed but `</trajectory>`); the `<trajectory>
 automaton, the closing `]` to a state that allows only `</trajectory>`, and that token to one that allows only the
 stop tokens. Nothing
 before `<trajectory>` is constrained, so the reasoning is the model's own. Used by `drive-r1 eval
---constrain-trajectory`; not in GRPO rollouts, whose log-probs must be those of the unmasked policy.
+--constrain-trajectory` and, with `constrain_trajectory = true`, by `drive-r1 train grpo`: its rollouts are drawn
+under the grammar and every log-prob pass (policy, old, reference) is that of the masked policy, through
+`TokenGrammar.states`.
 """
 
 from __future__ import annotations
@@ -45,6 +47,17 @@ class TokenGrammar:
     def advance(self, state: torch.Tensor, token: torch.Tensor) -> torch.Tensor:
         """state [B], token [B] -> the next state [B]."""
         return self.step[state, token].long()
+
+    def states(self, ids: torch.Tensor) -> torch.Tensor:
+        """ids [B, T] (completions from state 0) -> [B, T] long, the state each token was drawn in: what a
+        constrained sampler masked it by, for recomputing its log-probs (`grpo_core.logprobs`). One gather per
+        column for all rows, as in decoding."""
+        out = torch.zeros(ids.shape, dtype=torch.long, device=ids.device)
+        state = out[:, 0].clone()
+        for t in range(ids.shape[1] - 1):
+            state = self.advance(state, ids[:, t])
+            out[:, t + 1] = state
+        return out
 
 
 def waypoint_automaton(n_points: int = 6) -> tuple[dict[tuple[int, str], int], int, int]:

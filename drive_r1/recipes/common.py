@@ -19,7 +19,8 @@ from data.schema import PlanningSample, read_samples
 from data.text import SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, format_user_prompt
 from drive_r1.config import ConfigError, load_config
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
-from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE
+from vlm.grammar import TokenGrammar, trajectory_grammar
+from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE, TRAJ_OPEN
 
 SYSTEM_PROMPT_QA = "You are a driving assistant. Answer each numbered question about the camera images briefly."
 IMAGE_MODES = ("real", "blank", "drop")
@@ -232,3 +233,16 @@ __all__ = [
     "plan_prompt",
     "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids", "save_run_model", "tokenizer_corpus", "parse_recipe_args",
 ]
+
+
+def tokenizer_grammar(tok: Tokenizer) -> TokenGrammar:
+    """The `<trajectory>` block's token automaton (`vlm.grammar`) for this tokenizer. Both tags must be single tokens
+    (they are added tokens in this project's tokenizers); otherwise a ValueError says which is not."""
+    ids = {}
+    for tag in (TRAJ_OPEN, TRAJ_CLOSE):
+        try:
+            ids[tag] = tok.token_id(tag)
+        except KeyError:
+            raise ValueError(f"the trajectory grammar needs {tag} as one token; this tokenizer splits it") from None
+    pieces = tok.decode_batch([[i] for i in range(tok.vocab_size)])
+    return trajectory_grammar(pieces, ids[TRAJ_OPEN], ids[TRAJ_CLOSE], stop_token_ids(tok))

@@ -30,6 +30,7 @@ from drive_r1.recipes.common import (
     plan_prompt,
     rank_zero,
     stop_token_ids,
+    tokenizer_grammar,
     write_json,
 )
 from drive_r1.recipes.grpo import decode_completions
@@ -38,7 +39,6 @@ from grpo_core.train_common import autocast
 from rewards import RewardConfig
 from rewards.cli import markdown_table, score_predictions
 from vlm import VLM, SamplingParams, Tokenizer, load_pretrained
-from vlm.grammar import TokenGrammar, trajectory_grammar
 
 
 def model_uses_cot(model_dir: str | Path) -> bool:
@@ -61,19 +61,6 @@ def given_cot_prefix(sample: PlanningSample, mode: str) -> str:
     """The reference answer of `mode` up to and including `<trajectory>`: what `--given-cot` writes for the model."""
     target = format_target(sample, mode)  # raises, naming the sample, when it has no CoT of this mode
     return target[: target.index(TRAJ_OPEN) + len(TRAJ_OPEN)]
-
-
-def tokenizer_grammar(tok: Tokenizer) -> TokenGrammar:
-    """The `<trajectory>` block's token automaton (`vlm.grammar`) for this tokenizer. Both tags must be single tokens
-    (they are added tokens in this project's tokenizers); otherwise a ValueError says which is not."""
-    ids = {}
-    for tag in (TRAJ_OPEN, TRAJ_CLOSE):
-        try:
-            ids[tag] = tok.token_id(tag)
-        except KeyError:
-            raise ValueError(f"--constrain-trajectory needs {tag} as one token; this tokenizer splits it") from None
-    pieces = tok.decode_batch([[i] for i in range(tok.vocab_size)])
-    return trajectory_grammar(pieces, ids[TRAJ_OPEN], ids[TRAJ_CLOSE], stop_token_ids(tok))
 
 
 def generate_predictions(

@@ -30,6 +30,7 @@ from drive_r1.recipes.common import (
     rank_zero,
     require,
     stop_token_ids,
+    tokenizer_grammar,
 )
 from grpo_core.config import GRPOConfig
 from grpo_core.dist import init_distributed
@@ -43,6 +44,10 @@ from vlm import Tokenizer
 class GRPORecipe:
     out: str = ""  # run directory: model/, config.toml, train/metrics.jsonl
     cot: bool = True  # prompt for reasoning (<think>) before the trajectory; false for a no-CoT policy
+    # Draw rollouts with the <trajectory> block under its grammar (vlm.grammar) and train the masked policy: every
+    # log-prob, ratio and KL is that of the grammar-masked distribution. Not the paper's; evaluate such a model with
+    # `drive-r1 eval --constrain-trajectory`, the policy it was trained as.
+    constrain_trajectory: bool = False  # sample and train the grammar-masked policy (see above)
     model: ModelSection = field(default_factory=ModelSection)  # model.init: the stage-2 SFT checkpoint
     data: DataSection = field(default_factory=DataSection)  # data.train: the prompts (planning samples)
     rewards: RewardConfig = field(default_factory=RewardConfig)  # T / F / R / M (+ optional C) switches and weights
@@ -83,7 +88,8 @@ def run(recipe: GRPORecipe) -> list[dict]:
     images = ImageStore(image_size_of(model))
     prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
-    history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards), recipe.train, env)
+    grammar = tokenizer_grammar(tok).to(env.device) if recipe.constrain_trajectory else None
+    history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards), recipe.train, env, grammar=grammar)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
