@@ -46,7 +46,9 @@ class Policy(Protocol):
     def generate(
         self, ctx: Any, group_size: int, params: SamplingParams, generator: torch.Generator | None = None
     ) -> Completions:
-        """Sample `group_size` completions per prompt; each prompt's prefix is prefilled once."""
+        """Sample `group_size` completions per prompt; each prompt's prefix is prefilled once. With
+        `params.grammar` set, every token must be drawn from the logits masked by it (what the log-prob passes
+        recompute); a policy that cannot do that must raise rather than ignore it."""
 
     def completion_hidden(
         self, ctx: Any, prompt_index: torch.Tensor, completion_ids: torch.Tensor, completion_mask: torch.Tensor

@@ -228,13 +228,6 @@ def rank_zero() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
 
-__all__ = [
-    "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "finish_run",
-    "plan_prompt",
-    "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids", "save_run_model", "tokenizer_corpus", "parse_recipe_args",
-]
-
-
 def tokenizer_grammar(tok: Tokenizer) -> TokenGrammar:
     """The `<trajectory>` block's token automaton (`vlm.grammar`) for this tokenizer. Both tags must be single tokens
     (they are added tokens in this project's tokenizers); otherwise a ValueError says which is not."""
@@ -246,3 +239,10 @@ def tokenizer_grammar(tok: Tokenizer) -> TokenGrammar:
             raise ValueError(f"the trajectory grammar needs {tag} as one token; this tokenizer splits it") from None
     pieces = tok.decode_batch([[i] for i in range(tok.vocab_size)])
     return trajectory_grammar(pieces, ids[TRAJ_OPEN], ids[TRAJ_CLOSE], stop_token_ids(tok))
+
+
+__all__ = [
+    "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "finish_run",
+    "plan_prompt", "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids",
+    "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar",
+]
