@@ -94,12 +94,16 @@ def _model(seed: int = 0):
     return VLM(cfg).init_weights(std=0.1).eval(), tok
 
 
+def _forced_block_grammar(tok):
+    g = tokenizer_grammar(tok)
+    g.allowed[FREE] = False  # test only: the block opens at once, so that every row is constrained
+    g.allowed[FREE, tok.token_id(TRAJ_OPEN)] = True
+    return g
+
+
 def test_constrained_sampling_from_a_random_model_always_parses():
     model, tok = _model()
-    g = tokenizer_grammar(tok)
-    open_id = tok.token_id(TRAJ_OPEN)
-    g.allowed[FREE] = False  # test only: force the block to open at once, so that every row is constrained
-    g.allowed[FREE, open_id] = True
+    g = _forced_block_grammar(tok)
     ids = encode_prompt(tok, [{"role": "user", "content": "plan the next three seconds"}], 0)
     ctx = model.prepare([VLMPrompt(ids, None), VLMPrompt(ids[:-3], None)])
     stops = stop_token_ids(tok)
@@ -118,13 +122,6 @@ def test_constrained_sampling_from_a_random_model_always_parses():
         p = parse_output(text)
         assert p.status == "ok" and p.exact, text
     assert out.logprobs[out.mask].isfinite().all()
-
-
-def _forced_block_grammar(tok):
-    g = tokenizer_grammar(tok)
-    g.allowed[FREE] = False  # test only: the block opens at once, so that every row is constrained
-    g.allowed[FREE, tok.token_id(TRAJ_OPEN)] = True
-    return g
 
 
 def test_grpo_log_probs_of_a_constrained_rollout_are_the_samplers():
