@@ -1,9 +1,11 @@
 """Supervised fine-tuning through the same policy path as GRPO: loss = -log p(completion tokens) at T = 1.
 
-An example is (prompt object, completion token ids): the prompt goes to `policy.prepare`, the completion ids are
-the assistant tokens (include the end-of-turn token if the model should learn to stop). Only those tokens carry
-loss, so the cross-entropy is masked to the assistant turn by construction. The loss is the token mean over the
-whole optimizer step (all micro-batches, all ranks). Optimizer, schedule, gradient all-reduce, NaN guard,
+An example is (prompt object, completion token ids), or (prompt, ids, per-token loss weights): the prompt goes to
+`policy.prepare`, the completion ids are the assistant tokens (include the end-of-turn token if the model should
+learn to stop). Only those tokens carry loss, so the cross-entropy is masked to the assistant turn by construction.
+The loss is the token mean over the whole optimizer step (all micro-batches, all ranks); with weights, each
+token's term is scaled by its weight and the sum is still divided by the token count, so weights that average
+1 keep the step size. `train/loss` stays the unweighted NLL per token. Optimizer, schedule, gradient all-reduce, NaN guard,
 checkpoints and logging are the ones GRPO uses.
 """
 
@@ -31,16 +33,17 @@ from grpo_core.train_common import (
     trainable_params,
 )
 
-SFTExample = tuple[Any, Sequence[int]]
+SFTExample = tuple[Any, Sequence[int]] | tuple[Any, Sequence[int], Sequence[float]]
 
 
 def pad_completions(
-    completions: Sequence[Sequence[int]], pad_id: int, device: torch.device, first_index: int = 0
+    completions: Sequence[Sequence[int]], pad_id: int, device: torch.device, indices: Sequence[int] | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Right-pad token lists: (ids [B, T] long, mask [B, T] bool). `first_index` names examples in errors."""
+    """Right-pad token lists: (ids [B, T] long, mask [B, T] bool). `indices` (each row's example index, default
+    0..B-1) name examples in errors."""
     for i, c in enumerate(completions):
         if len(c) == 0:
-            raise ValueError(f"SFT example {first_index + i}: the completion has no tokens")
+            raise ValueError(f"SFT example {i if indices is None else indices[i]}: the completion has no tokens")
     t = max(len(c) for c in completions)
     ids = torch.full((len(completions), t), pad_id, dtype=torch.long)
     mask = torch.zeros((len(completions), t), dtype=torch.bool)
@@ -50,6 +53,26 @@ def pad_completions(
     return ids.to(device), mask.to(device)
 
 
+def pad_weights(
+    examples: Sequence[SFTExample], t: int, device: torch.device, indices: Sequence[int] | None = None
+) -> torch.Tensor | None:
+    """[B, t] float32 per-token loss weights, right-padded with 0; None when no example carries weights (an example
+    without them weighs 1 per token). `indices` name examples in errors, as in `pad_completions`."""
+    if all(len(e) < 3 for e in examples):
+        return None
+    w = torch.zeros((len(examples), t), dtype=torch.float32)
+    for i, e in enumerate(examples):
+        n = len(e[1])
+        if len(e) < 3:
+            w[i, :n] = 1.0
+            continue
+        if len(e[2]) != n:
+            name = i if indices is None else indices[i]
+            raise ValueError(f"SFT example {name}: {len(e[2])} loss weights for {n} completion tokens")
+        w[i, :n] = torch.as_tensor(list(e[2]), dtype=torch.float32)
+    return w.to(device)
+
+
 def sft_train(
     policy: Any,
     examples: Sequence[SFTExample],
@@ -57,7 +80,8 @@ def sft_train(
     env: DistEnv | None = None,
     pad_id: int = 0,
 ) -> list[dict[str, float]]:
-    """Train `policy` on (prompt, completion ids) pairs. Returns per-step metrics reduced over ranks."""
+    """Train `policy` on (prompt, completion ids[, token weights]) examples. Returns per-step metrics reduced over
+    ranks."""
     cfg.validate()
     env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
     device = policy.output_embedding().device
@@ -76,7 +100,8 @@ def sft_train(
         t0 = time.perf_counter()
         order = stream_take(len(examples), run.cursor, cfg.batch_size, cfg.seed)[lo:hi]
         prompts = [examples[i][0] for i in order]
-        ids, mask = pad_completions([examples[i][1] for i in order], pad_id, device, first_index=order[0])
+        ids, mask = pad_completions([examples[i][1] for i in order], pad_id, device, indices=order)
+        weights = pad_weights([examples[i] for i in order], ids.shape[1], device, indices=order)
         with torch.no_grad(), autocast(device, cfg.bf16):
             ctx = policy.prepare(prompts)
         n_tok = reduce_sums(env, {"tokens": mask.sum().item()})["tokens"]
@@ -87,7 +112,8 @@ def sft_train(
             with autocast(device, cfg.bf16):
                 logp, _ = policy_logprobs(policy, ctx, rows[sl], ids[sl], mask[sl], 1.0, cfg.logprob_chunk)
             nll = -masked_sum(logp, mask[sl])
-            (nll / n_tok).backward()
+            loss = nll if weights is None else -masked_sum(logp * weights[sl], mask[sl])
+            (loss / n_tok).backward()
             nll_sum += nll.detach().double().cpu()
         del ctx
         lr = optimizer.param_groups[0]["lr"]

@@ -69,5 +69,53 @@ def test_sft_learns_the_copy_task():
 
 
 def test_sft_rejects_an_empty_completion_naming_the_example():
-    with pytest.raises(ValueError, match="SFT example 6: the completion has no tokens"):
-        pad_completions([[1, 2], [3]] + [[]], pad_id=0, device=torch.device("cpu"), first_index=4)
+    with pytest.raises(ValueError, match="SFT example 9: the completion has no tokens"):
+        pad_completions([[1, 2], [3]] + [[]], pad_id=0, device=torch.device("cpu"), indices=[4, 2, 9])
+
+
+def test_sft_names_the_bad_example_by_its_index_not_its_place_in_the_batch():
+    ex = copy_examples()
+    ex[5] = (ex[5][0], [])  # batches are shuffled: the error must still say 5
+    with pytest.raises(ValueError, match="SFT example 5: the completion has no tokens"):
+        sft_train(ToyPolicy(), ex, _cfg(), env=DistEnv())
+
+
+def _captured_grads(policy):
+    """Sum of every gradient each parameter receives (over micro-batches), before the optimizer clears it."""
+    got = {n: torch.zeros_like(p) for n, p in policy.named_parameters()}
+    for n, p in policy.named_parameters():
+        p.register_hook(lambda g, n=n: got[n].add_(g))
+    return got
+
+
+def test_sft_token_weights_scale_each_token_and_keep_the_unweighted_loss():
+    ex = copy_examples()
+    g = torch.Generator().manual_seed(1)
+    weighted = [(p, c, (torch.rand(len(c), generator=g) * 3).tolist()) for p, c in ex]
+    torch.manual_seed(0)
+    policy = ToyPolicy(ToyConfig()).double()
+    ref = ToyPolicy(ToyConfig()).double()
+    ref.load_state_dict(policy.state_dict())
+    # slow reference: weighted NLL over full-sequence logits, divided by the token count (not the weight sum)
+    n_tok = sum(len(c) for _, c in ex)
+    loss = 0.0
+    for prompt, comp, w in weighted:
+        logits = ref.head(ref.hidden(torch.tensor([prompt + comp])))[0, len(prompt) - 1 : -1]
+        nll = F.cross_entropy(logits, torch.tensor(comp), reduction="none")
+        loss = loss + (nll * torch.tensor(w, dtype=torch.float64)).sum() / n_tok
+    loss.backward()
+    with torch.no_grad():
+        plain = _reference_ce(ref, ex)
+    got = _captured_grads(policy)
+    hist = sft_train(policy, weighted, _cfg(micro_batch_size=3), env=DistEnv())
+    for n, p in ref.named_parameters():
+        assert torch.allclose(got[n], p.grad, rtol=1e-9, atol=1e-12), n
+    assert max(p.grad.abs().max().item() for p in ref.parameters()) > 1e-3  # the comparison is not of zeros
+    assert hist[0]["train/loss"] == pytest.approx(plain, rel=1e-9)  # the log shows the unweighted NLL
+
+
+def test_sft_token_weights_must_match_the_completion_naming_the_example():
+    ex = [(p, c, [1.0] * len(c)) for p, c in copy_examples()]
+    ex[5] = (ex[5][0], ex[5][1], [1.0] * (len(ex[5][1]) + 1))
+    with pytest.raises(ValueError, match="SFT example 5: .* loss weights for .* completion tokens"):
+        sft_train(ToyPolicy(), ex, _cfg(), env=DistEnv())

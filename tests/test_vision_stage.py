@@ -9,10 +9,19 @@ import torch
 from PIL import Image
 
 from data.schema import PlanningSample
-from drive_r1.recipes.common import ImageStore, ModelSection, build_or_load
-from drive_r1.recipes.vision import TokenDetectors, balance_weights, detector_loss, detector_tasks, vision_train
+from drive_r1.recipes.common import ImageStore, ModelSection, build_or_load, completion_ids, qa_answer_text
+from drive_r1.recipes.sft import qa_target
+from drive_r1.recipes.vision import (
+    TokenDetectors,
+    answer_weights,
+    balance_weights,
+    detector_loss,
+    detector_tasks,
+    vision_train,
+)
 from grpo_core.config import SFTConfig
 from grpo_core.dist import init_distributed
+from vlm.tokenizer import Tokenizer
 
 
 def sample(sid, pairs, images=(), root=""):
@@ -148,3 +157,24 @@ def test_samples_with_different_cameras_are_an_error_naming_one(colour_world):
     with pytest.raises(ValueError, match="sample odd has 0 camera images"):
         vision_train(model, colour_world[:4] + [odd], store.pixels, detector_tasks(colour_world), cfg,
                      init_distributed("cpu"))
+
+
+def test_answer_weights_by_hand():
+    # 40 asks of one fact (30 "No", 10 "Yes") and a free-text question (40 answers: not a task, weight 1)
+    samples = [sample(f"s{i}", [("Is it raining?", "No" if i < 30 else "Yes"), ("Why?", f"reason {i}")])
+               for i in range(40)]
+    assert answer_weights(samples, 0.0) == {("Is it raining?", "No"): 1.0, ("Is it raining?", "Yes"): 1.0}
+    w = answer_weights(samples, 1.0)  # n * w equal across answers, 30 w_no + 10 w_yes = 40
+    assert w[("Is it raining?", "No")] == pytest.approx(2 / 3) and w[("Is it raining?", "Yes")] == pytest.approx(2.0)
+    assert ("Why?", "reason 3") not in w
+
+
+def test_qa_target_weighs_each_answer_line_by_its_pair():
+    s = sample("s0", [("Is it raining?", "No, the sky is clear."), ("Is the road wet?", "Yes, it is wet.")])
+    tok = Tokenizer.train_bpe([qa_answer_text(s)] * 4, vocab_size=300)
+    ids, weights = qa_target(tok, s, {("Is the road wet?", "Yes, it is wet."): 3.0})
+    assert ids == completion_ids(tok, qa_answer_text(s))  # the same target as without weights
+    assert len(weights) == len(ids) and weights[-1] == 1.0  # end of turn
+    heavy = tok.decode([i for i, w in zip(ids, weights) if w == 3.0])
+    light = tok.decode([i for i, w in zip(ids[:-1], weights[:-1]) if w == 1.0])
+    assert heavy == "2. Yes, it is wet." and light == "1. No, the sky is clear.\n"

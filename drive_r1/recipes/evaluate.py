@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from data.cot import parse_decision
 from data.schema import PlanningSample, write_jsonl
-from data.text import TRAJ_CLOSE, TRAJ_OPEN, format_target
+from data.text import TRAJ_OPEN, format_target
 from drive_r1.recipes.common import (
     IMAGE_MODES,
     ImageStore,

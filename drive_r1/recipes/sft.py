@@ -38,7 +38,7 @@ from drive_r1.recipes.common import (
     require,
     tokenizer_corpus,
 )
-from drive_r1.recipes.vision import detector_tasks, vision_train
+from drive_r1.recipes.vision import answer_weights, detector_tasks, vision_train
 from grpo_core.config import SFTConfig
 from grpo_core.dist import init_distributed
 from grpo_core.sft import sft_train
@@ -60,6 +60,10 @@ class SFTRecipe:
     # Stage 0 only: weigh each answer's loss by (its count in the training QA)^-vision_balance within its question,
     # so rare facts (a pedestrian in the road, a blocked lane) are not drowned by "no". 0: plain cross-entropy.
     vision_balance: float = 0.0  # stage vision: answer loss weight (its count)^-vision_balance per question; 0 = off
+    # Stage-1 only: the same weights on the tokens of each answer line (a question's answers keep their total
+    # weight; free-text answers weigh 1). Without it, stage-1 answered "no" to every pedestrian and blocked-lane
+    # question of the demo's val set, though stage 0's detectors had been taught to see them.
+    qa_balance: float = 0.0  # stage qa: answer-token loss weight (its count)^-qa_balance per question; 0 = off
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
     train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10),
@@ -72,19 +76,34 @@ class SFTRecipe:
             raise ValueError(f"target {self.target!r} is not one of {list(TARGETS)}")
         if not 0.0 <= self.image_dropout <= 1.0:
             raise ValueError(f"image_dropout must be in [0, 1], got {self.image_dropout}")
-        if not 0.0 <= self.vision_balance <= 1.0:
-            raise ValueError(f"vision_balance must be in [0, 1], got {self.vision_balance}")
+        for key in ("vision_balance", "qa_balance"):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                raise ValueError(f"{key} must be in [0, 1], got {getattr(self, key)}")
+
+
+def qa_target(tok, sample, pair_weight: dict[tuple[str, str], float]) -> tuple[list[int], list[float]]:
+    """Stage-1 target ids (`qa_answer_text` + end of turn) and one loss weight per id: the weight of the answer
+    line the token starts in (`pair_weight`, default 1); the end-of-turn token weighs 1."""
+    text = qa_answer_text(sample)
+    ids, spans = tok.encode_with_offsets(text)
+    line_w = [pair_weight.get((qa["q"], qa["a"]), 1.0) for qa in sample.qa]
+    weights = [line_w[min(text.count("\n", 0, start), len(line_w) - 1)] for start, _ in spans]
+    return ids + [tok.im_end_id], weights + [1.0]
 
 
 def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple[DrivePrompt, list[int]]]:
     images = ImageStore(image_size_of(model))
     n_img = model.cfg.image_tokens_per_image
     examples = []
+    pair_weight = answer_weights(samples, recipe.qa_balance) if recipe.stage == "qa" and recipe.qa_balance else {}
     for s in samples:
         if recipe.stage == "qa":
             if s.qa:
-                ids = encode_prompt(tok, qa_messages(s), n_img)
-                examples.append((DrivePrompt(ids, images.pixels(s), s), completion_ids(tok, qa_answer_text(s))))
+                prompt = DrivePrompt(encode_prompt(tok, qa_messages(s), n_img), images.pixels(s), s)
+                if pair_weight:
+                    examples.append((prompt, *qa_target(tok, s, pair_weight)))
+                else:
+                    examples.append((prompt, completion_ids(tok, qa_answer_text(s))))
             continue
         mode = recipe.target
         if mode == "mix":

@@ -172,6 +172,18 @@ def balance_weights(counts: Sequence[int], offsets: Sequence[int], power: float)
     return w.float()
 
 
+def answer_weights(samples: Sequence[PlanningSample], power: float) -> dict[tuple[str, str], float]:
+    """{(question text, answer): loss weight} for the QA pairs of `samples` that belong to a `detector_tasks` task:
+    `balance_weights` over the task's answers, so a task's pairs keep their total weight. Pairs not listed (free
+    text, rare questions) weigh 1. Used by stage-1 (`qa_balance`): the LM must learn to *say* the rare facts too."""
+    tasks = detector_tasks(samples)
+    task_of, offsets = tasks.task_of(), tasks.offsets
+    counts = Counter(t for s in samples for _, t in tasks.labels(s, task_of))
+    w = balance_weights([counts[c] for c in range(offsets[-1])], offsets, power).tolist()
+    return {(q, a): w[offsets[i] + k] for i, qs in enumerate(tasks.questions) for q in qs
+            for k, a in enumerate(tasks.answers[i])}
+
+
 class VisionStage(nn.Module):
     """What stage 0 trains: the VLM's vision encoder and projector (shared, not copied) and the detectors."""
 
