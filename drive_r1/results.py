@@ -71,6 +71,12 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
                   "| QA domain | exact, images | exact, blank | always the most common answer |", "|---|---|---|---|"]
         lines += [f"| {d} | {100 * r['image']:.1f}% | {100 * r['blank']:.1f}% | "
                   f"{_pct(r.get('always_mode'))} |" for d, r in q["by_domain"].items()]
+        asked = sorted((k, r) for k, r in q["by_question"].items() if r["n"] >= 10 and "recall_image" in r)
+        if asked:  # free-text sets (DriveLM) ask most questions once
+            lines += ["", "| question | n | exact, images | always the most common answer | mean recall over its "
+                          "answers, images |", "|---|---|---|---|---|"]
+            lines += [f"| {k} | {r['n']} | {100 * r['image']:.1f}% | {100 * r['always_mode']:.1f}% | "
+                      f"{100 * r['recall_image']:.1f}% |" for k, r in asked[:40]]
     if timings:
         lines += ["", "| step | wall time (s) |", "|---|---|"] + [f"| {k} | {v:.0f} |" for k, v in timings.items()]
     return "\n".join(lines)

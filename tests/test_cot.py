@@ -211,3 +211,12 @@ def test_always_mode_by_hand():
     by_domain, by_q = always_mode(samples)
     assert by_q == {"Bend?": (3, 2 / 3), "Light?": (4, 2 / 4)}
     assert by_domain == {"element recognition": 2 / 4, "traffic graph": 2 / 3}
+
+
+def test_mean_recall_by_hand():
+    from drive_r1.recipes.qa_probe import mean_recall
+
+    # "no" always right (9 pairs), "yes" right once of 3: exact rate 10 / 12, mean recall (1 + 1 / 3) / 2
+    assert mean_recall({"no": [1] * 9, "yes": [1, 0, 0]}) == 2 / 3
+    assert mean_recall({"no": [1] * 9, "yes": [0]}) == 0.5  # always "no": 1 / K
+    assert mean_recall({}) == 0.0

@@ -57,6 +57,7 @@ def test_every_artefact_exists(demo_run):
         "element recognition", "traffic knowledge", "traffic graph", "target attributes", "ego decision"}
     assert all(0.0 < r["always_mode"] <= 1.0 for r in qa["by_domain"].values())
     assert sum(r["n"] for r in qa["by_question"].values()) == qa["n_pairs"]
+    assert all(0.0 <= r["recall_image"] <= 1.0 and 0.0 <= r["recall_blank"] <= 1.0 for r in qa["by_question"].values())
     for name in ("cot_long", "cot_short", "cot_mix", "grpo"):  # every CoT row reports its reasoning accuracy
         r = json.loads((runs / "eval" / name / "scores.json").read_text())["image"]["reasoning"]
         assert r["n"] == 8 and 0.0 <= r["decision"] <= r["cue"] <= 1.0

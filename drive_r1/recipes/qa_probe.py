@@ -6,7 +6,9 @@ stage-1 training, once with the real images and once with blank ones, and two th
   * greedy answers: the fraction that equal the reference exactly, overall, per domain (element recognition,
     traffic graph, ...) and per question text.
 Each is set beside the rate of always giving the question's most common val answer (`always_mode`). That is the
-bar a model that reads the images must clear: stage-1 never sees blank images, so its blank-image score can fall
+bar a model that reads the images must clear, and per question also the mean recall over its answers
+(`recall`: always one of K answers scores 1/K, so a model that says "no" to every rare fact cannot hide behind the
+exact rate; one that answers its rare facts more often trades exact rate for it): stage-1 never sees blank images, so its blank-image score can fall
 far below it and make a model that only learnt the answer prior look as if it reads. Measured on the tiny demo's
 stage-1 model (200 val scenes): the light question 78 % (always-mode 62 %, blank 15 %), but the pedestrian, lead
 vehicle, brake-light, blocked-lane and bend questions at or below their always-mode rates.
@@ -42,10 +44,15 @@ def _norm(text: str | None) -> str:
     return "" if text is None else " ".join(text.replace(IM_END, "").split()).lower()
 
 
+def mean_recall(hits: dict[str, list[int]]) -> float:
+    """Mean over answers of the fraction of that answer's pairs answered exactly: {answer: [0/1 per pair]}."""
+    return sum(sum(v) / len(v) for v in hits.values()) / max(len(hits), 1)
+
+
 def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_new_tokens: int = 160,
               progress: bool = True) -> dict:
-    """{nll, accuracy, by_domain: {domain: accuracy}, by_question: {question: accuracy}, n_pairs} over every QA pair
-    of `samples`."""
+    """{nll, accuracy, by_domain: {domain: accuracy}, by_question: {question: accuracy}, recall: {question: mean
+    recall over its answers}, n_pairs} over every QA pair of `samples`."""
     samples = [s for s in samples if s.qa]
     images = ImageStore(image_size_of(model))
     n_img = model.cfg.image_tokens_per_image
@@ -54,6 +61,7 @@ def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_ne
     nll, tokens = 0.0, 0
     right: dict[str, list[int]] = defaultdict(list)
     by_q: dict[str, list[int]] = defaultdict(list)
+    by_qa: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(list))
     model.eval()
     bar = tqdm(total=len(samples), desc=f"eval-qa {image_mode}", unit="sample", disable=not progress)
     with torch.no_grad():
@@ -71,12 +79,14 @@ def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_ne
                 for qa, got in zip(s.qa, split_qa_answers(text, len(s.qa))):
                     right[qa["domain"]].append(int(_norm(got) == _norm(qa["a"])))
                     by_q[qa["q"]].append(right[qa["domain"]][-1])
+                    by_qa[qa["q"]][_norm(qa["a"])].append(right[qa["domain"]][-1])
             bar.update(len(chunk))
     bar.close()
     every = [x for v in right.values() for x in v]
     return {"n_pairs": len(every), "nll": nll / max(tokens, 1), "accuracy": sum(every) / max(len(every), 1),
             "by_domain": {d: sum(v) / len(v) for d, v in sorted(right.items())},
-            "by_question": {q: sum(v) / len(v) for q, v in sorted(by_q.items())}}
+            "by_question": {q: sum(v) / len(v) for q, v in sorted(by_q.items())},
+            "recall": {q: mean_recall(h) for q, h in sorted(by_qa.items())}}
 
 
 def always_mode(samples) -> tuple[dict[str, float], dict[str, tuple[int, float]]]:
@@ -115,7 +125,9 @@ def main(argv: list[str]) -> int:
               "by_domain": {d: {"image": a, "blank": blank["by_domain"].get(d, 0.0), "always_mode": mode_domain[d]}
                             for d, a in image["by_domain"].items()},
               "by_question": {q: {"n": mode_q[q][0], "image": a, "blank": blank["by_question"].get(q, 0.0),
-                                  "always_mode": mode_q[q][1]} for q, a in image["by_question"].items()}}
+                                  "always_mode": mode_q[q][1], "recall_image": image["recall"][q],
+                                  "recall_blank": blank["recall"].get(q, 0.0)}
+                        for q, a in image["by_question"].items()}}
     if args.out:
         write_json(args.out, result)
     print(f"stage-1 QA over {result['n_pairs']} val pairs: exact answers {100 * result['accuracy_image']:.1f}% with "
@@ -125,6 +137,8 @@ def main(argv: list[str]) -> int:
     for d, r in result["by_domain"].items():
         print(f"  {d}: {100 * r['image']:.1f}% / {100 * r['blank']:.1f}% / {100 * r['always_mode']:.1f}%")
     common = sorted(result["by_question"].items(), key=lambda kv: -kv[1]["n"])[:40]
+    print("  per question (n >= 10), the same three, then the mean recall over its answers with the images:")
     for q, r in sorted(kv for kv in common if kv[1]["n"] >= 10):  # free-text sets (DriveLM) ask most things once
-        print(f"    {q} (n={r['n']}): {100 * r['image']:.1f}% / {100 * r['blank']:.1f}% / {100 * r['always_mode']:.1f}%")
+        print(f"    {q} (n={r['n']}): {100 * r['image']:.1f}% / {100 * r['blank']:.1f}% / {100 * r['always_mode']:.1f}%"
+              f"; recall {100 * r['recall_image']:.1f}%")
     return 0
