@@ -16,6 +16,7 @@ Writes OUT/model (checkpoint), OUT/config.toml (resolved config) and OUT/train/m
 from __future__ import annotations
 
 import random
+from bisect import bisect_left
 from dataclasses import dataclass, field
 
 from data.schema import read_samples
@@ -87,11 +88,13 @@ def qa_target(tok, sample, pair_weight: dict[tuple[str, str], float]) -> tuple[l
     text = qa_answer_text(sample)
     ids, spans = tok.encode_with_offsets(text)
     line_w = [pair_weight.get((qa["q"], qa["a"]), 1.0) for qa in sample.qa]
-    weights = [line_w[min(text.count("\n", 0, start), len(line_w) - 1)] for start, _ in spans]
+    breaks = [i for i, c in enumerate(text) if c == "\n"]  # a newline token belongs to the line it ends
+    weights = [line_w[min(bisect_left(breaks, start), len(line_w) - 1)] for start, _ in spans]
     return ids + [tok.im_end_id], weights + [1.0]
 
 
-def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple[DrivePrompt, list[int]]]:
+def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple]:
+    """(prompt, completion ids) per example, and the ids' loss weights as a third item under `qa_balance`."""
     images = ImageStore(image_size_of(model))
     n_img = model.cfg.image_tokens_per_image
     examples = []
