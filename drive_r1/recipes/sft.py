@@ -62,8 +62,9 @@ class SFTRecipe:
     # so rare facts (a pedestrian in the road, a blocked lane) are not drowned by "no". 0: plain cross-entropy.
     vision_balance: float = 0.0  # stage vision: answer loss weight (its count)^-vision_balance per question; 0 = off
     # Stage-1 only: the same weights on the tokens of each answer line (a question's answers keep their total
-    # weight; free-text answers weigh 1). Without it, stage-1 answered "no" to every pedestrian and blocked-lane
-    # question of the demo's val set, though stage 0's detectors had been taught to see them.
+    # weight; free-text answers weigh 1). Without it the demo's stage-1 answers "no" to every pedestrian and
+    # blocked-lane question of val; with it, it says them, and says the rare answer of other questions too often
+    # (README, "Rare facts in stage-1"). Off in every preset.
     qa_balance: float = 0.0  # stage qa: answer-token loss weight (its count)^-qa_balance per question; 0 = off
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
