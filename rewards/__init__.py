@@ -1,4 +1,4 @@
-"""Output parsing, the four GRPO rewards (and an optional collision term) and the planning metrics.
+"""Output parsing, the four GRPO rewards (and optional collision and cue terms) and the planning metrics.
 
 numpy + shapely only: no torch."""
 
@@ -11,16 +11,19 @@ from .rewards import (
     RewardConfig,
     collision_penalty,
     compute_rewards,
+    cue_reward,
     format_reward,
     meta_action_reward,
     parse_meta_action,
+    reference_decisions,
     repetition_penalty,
     trajectory_reward,
 )
 
 __all__ = [
     "ABLATIONS", "COLLISION_MODES", "COMPONENTS", "IdReport", "PROTOCOLS", "Parsed", "RewardConfig", "STATUSES",
-    "collision_penalty", "compute_rewards", "format_reward", "match_predictions", "meta_action_reward", "parse_many",
-    "parse_meta_action", "parse_output", "planning_metrics", "points_array", "read_predictions", "repetition_penalty",
+    "collision_penalty", "compute_rewards", "cue_reward", "format_reward", "match_predictions", "meta_action_reward", "parse_many",
+    "parse_meta_action", "parse_output", "planning_metrics", "points_array", "read_predictions", "reference_decisions",
+    "repetition_penalty",
     "score_predictions", "step_collisions", "trajectory_reward",
 ]

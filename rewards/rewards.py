@@ -4,8 +4,9 @@
     format       1 for exactly <think>...</think><trajectory>[6 points]</trajectory> (+ optional EOS), else 0
     meta_action  0.5 [lateral matches] + 0.5 [longitudinal matches]  in [0, 1]
     repetition   -(0.5 * repeated-sentence fraction + 0.5 * repeated-n-gram fraction)  in [-1, 0]
-and one that is not the paper's, off by default:
+and two that are not the paper's, off by default:
     collision    -1 when the planned ego box hits an agent (ST-P3 grid test) at a valid step the GT does not, else 0
+    cue          0.5 [the CoT's decision names the reference's cue] + 0.5 [with the same facts]  in [0, 1]
 The exact definitions, constants and sources are in rewards/README.md.
 """
 
@@ -17,13 +18,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from data.cot import parse_decision
 from data.schema import LATERAL, LONGITUDINAL, PlanningSample
 from data.text import DECISION_PREFIX
 
 from .metrics import gt_arrays, step_collisions
 from .parse import Parsed, parse_output, points_array
 
-COMPONENTS = ("trajectory", "format", "repetition", "meta_action", "collision")
+COMPONENTS = ("trajectory", "format", "repetition", "meta_action", "collision", "cue")
 REPETITION_NGRAM = 4  # words; 4-grams ignore the short stock phrases any fluent text repeats
 REPETITION_MIN_WORDS = 3  # shorter sentences ("Go.") are not counted as steps
 DISTANCES = ("stacked", "mean")
@@ -154,6 +156,30 @@ def collision_penalty(parsed: Sequence[Parsed | str], samples: Sequence[Planning
     return np.where(ok & hit.any(1), -1.0, 0.0)
 
 
+def reference_decisions(samples: Sequence[PlanningSample]) -> list[tuple[tuple[str, ...], str] | None]:
+    """Each sample's reference decision ((cue family, facts...), action) from its CoT's decision sentence
+    (`data.cot.parse_decision`; the short CoT, else the long), None where it has none in the built-in world's
+    grammar (DriveLM text, say)."""
+    out = []
+    for s in samples:
+        ref = parse_decision(s.cot.get("short") or s.cot.get("long") or "")
+        out.append(None if ref is None or ref[0][0] == "unparsed" else ref)
+    return out
+
+
+def cue_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample]) -> np.ndarray:
+    """[B] in [0, 1]: 0.5 when the reasoning's decision sentence names the reference's cue family ("a red light",
+    "a stopped vehicle blocks my lane"), 0.5 more when its facts match too (red, the trailer); 0 without a
+    decision sentence or without a reference cue. The paper's rewards do not score the reasoning, and a 4.4 M-parameter
+    model drifts to one stock cue under them (README, "Rare facts in stage-1")."""
+    out = np.zeros(len(samples))
+    for i, (p, ref) in enumerate(zip(_as_parsed(parsed), reference_decisions(samples))):
+        got = parse_decision(p.think) if ref is not None and p.think else None
+        if got is not None and got[0][0] == ref[0][0]:
+            out[i] = 1.0 if got[0] == ref[0] else 0.5
+    return out
+
+
 @dataclass
 class RewardConfig:
     """Which components enter the GRPO reward and with what weight. Defaults: the paper's T+F+R+M, weight 1, and the
@@ -164,11 +190,13 @@ class RewardConfig:
     repetition: bool = True  # R: penalty in [-1, 0] on repeated reasoning
     meta_action: bool = True  # M: 0.5 lateral + 0.5 longitudinal
     collision: bool = False  # C (not the paper's): -1 when the plan hits an agent the GT does not
+    cue: bool = False  # (not the paper's): 0.5 right cue family + 0.5 right facts in the decision sentence
     w_trajectory: float = 1.0  # weight of T in the total
     w_format: float = 1.0  # weight of F in the total
     w_repetition: float = 1.0  # weight of R in the total
     w_meta_action: float = 1.0  # weight of M in the total
     w_collision: float = 1.0  # weight of C in the total
+    w_cue: float = 1.0  # weight of the cue term in the total
     distance: str = "stacked"  # 'stacked' (paper) | 'mean' (per-waypoint mean)
     require_think: bool = True  # False for no-CoT models: format wants the trajectory alone
     repetition_ngram: int = REPETITION_NGRAM  # n of the repeated-n-gram term
@@ -204,7 +232,7 @@ def compute_rewards(
     texts: Sequence[str | Parsed], samples: Sequence[PlanningSample], cfg: RewardConfig | None = None
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """-> (total [B], {component: [B]}). The paper's four are always computed (for logging; disabled ones weigh 0);
-    the collision term only when it is enabled, since it runs the collision test again."""
+    the collision and cue terms only when enabled (the collision test runs again; the cue needs a reference CoT)."""
     cfg = cfg or RewardConfig()
     if len(texts) != len(samples):
         raise ValueError(f"compute_rewards: {len(texts)} completions but {len(samples)} samples")
@@ -217,6 +245,8 @@ def compute_rewards(
     }
     if cfg.collision:
         comps["collision"] = collision_penalty(parsed, samples)
+    if cfg.cue:
+        comps["cue"] = cue_reward(parsed, samples)
     total = np.zeros(len(samples))
     for c, w in cfg.weights().items():
         if w:

@@ -14,6 +14,7 @@ from rewards.rewards import (
     RewardConfig,
     collision_penalty,
     compute_rewards,
+    cue_reward,
     format_reward,
     meta_action_reward,
     parse_meta_action,
@@ -182,3 +183,24 @@ def test_composite_weights_switches_and_ablations():
         RewardConfig.from_dict({"metaaction": False})
     with pytest.raises(ValueError, match="completions"):
         compute_rewards([text, text], [s])
+
+
+def test_cue_reward_by_hand():
+    red = sample("s0", cot={"short": "The light ahead is red, so I slow to a stop. Meta-action: straight, decelerate."})
+    trailer = sample("s1", cot={"long": "Traffic knowledge: ... Ego decision: A stopped trailer blocks my lane, so I "
+                                        "slow down and start moving to the left lane."})
+    none = sample("s2")  # no reference CoT (DriveLM, say): never rewarded
+    cases = [
+        (red, "A red light is ahead, so I slow down.", 1.0),  # same cue and fact, reworded, other action
+        (red, "The traffic light shows green, so I keep speed.", 0.5),  # the family only
+        (red, "The car ahead is braking, so I slow down.", 0.0),  # another cue
+        (red, None, 0.0),  # no reasoning
+        (trailer, "A stopped trailer blocks my lane, so I stop.", 1.0),  # the long CoT's decision sentence
+        (trailer, "A stopped construction vehicle blocks my lane, so I stop.", 0.5),
+        (none, "A red light is ahead, so I slow down.", 0.0),
+    ]
+    got = cue_reward([traj_text(GT, think) for _, think, _ in cases], [s for s, _, _ in cases])
+    assert got.tolist() == [want for _, _, want in cases]
+    total, comps = compute_rewards([traj_text(GT, cases[1][1])], [red], RewardConfig(cue=True, w_cue=2.0))
+    assert comps["cue"][0] == 0.5 and total[0] == pytest.approx(sum(comps[c][0] for c in comps if c != "cue") + 1.0)
+    assert "cue" not in compute_rewards([traj_text(GT)], [red])[1]  # off by default, not even computed

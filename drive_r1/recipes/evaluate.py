@@ -36,7 +36,7 @@ from drive_r1.recipes.common import (
 from drive_r1.recipes.grpo import decode_completions
 from grpo_core.dist import DistEnv, barrier, init_distributed, shutdown
 from grpo_core.train_common import autocast
-from rewards import RewardConfig
+from rewards import RewardConfig, reference_decisions
 from rewards.cli import markdown_table, score_predictions
 from vlm import VLM, SamplingParams, Tokenizer, load_pretrained
 
@@ -191,9 +191,8 @@ def reasoning_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict])
     text = {p["id"]: p["text"] for p in preds}
     n = cue = decision = 0
     said: dict[str, dict[str, int]] = {}
-    for s in samples:
-        ref = parse_decision(s.cot.get("short") or s.cot.get("long") or "")
-        if ref is None or ref[0][0] == "unparsed":
+    for s, ref in zip(samples, reference_decisions(samples)):
+        if ref is None:
             continue
         n += 1
         got = parse_decision(text.get(s.id, ""))
