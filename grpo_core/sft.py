@@ -5,8 +5,8 @@ An example is (prompt object, completion token ids), or (prompt, ids, per-token 
 learn to stop). Only those tokens carry loss, so the cross-entropy is masked to the assistant turn by construction.
 The loss is the token mean over the whole optimizer step (all micro-batches, all ranks); with weights, each
 token's term is scaled by its weight and the sum is still divided by the token count, so weights that average
-1 keep the step size. `train/loss` stays the unweighted NLL per token. Optimizer, schedule, gradient all-reduce, NaN guard,
-checkpoints and logging are the ones GRPO uses.
+1 keep the step size. `train/loss` stays the unweighted NLL per token. Optimizer, schedule, gradient all-reduce,
+NaN guard, checkpoints and logging are the ones GRPO uses.
 """
 
 from __future__ import annotations

@@ -22,8 +22,8 @@ from .rewards import (
 
 __all__ = [
     "ABLATIONS", "COLLISION_MODES", "COMPONENTS", "IdReport", "PROTOCOLS", "Parsed", "RewardConfig", "STATUSES",
-    "collision_penalty", "compute_rewards", "cue_reward", "format_reward", "match_predictions", "meta_action_reward", "parse_many",
-    "parse_meta_action", "parse_output", "planning_metrics", "points_array", "read_predictions", "reference_decisions",
-    "repetition_penalty",
-    "score_predictions", "step_collisions", "trajectory_reward",
+    "collision_penalty", "compute_rewards", "cue_reward", "format_reward", "match_predictions",
+    "meta_action_reward", "parse_many", "parse_meta_action", "parse_output", "planning_metrics", "points_array",
+    "read_predictions", "reference_decisions", "repetition_penalty", "score_predictions", "step_collisions",
+    "trajectory_reward",
 ]

@@ -170,8 +170,8 @@ def reference_decisions(samples: Sequence[PlanningSample]) -> list[tuple[tuple[s
 def cue_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample]) -> np.ndarray:
     """[B] in [0, 1]: 0.5 when the reasoning's decision sentence names the reference's cue family ("a red light",
     "a stopped vehicle blocks my lane"), 0.5 more when its facts match too (red, the trailer); 0 without a
-    decision sentence or without a reference cue. The paper's rewards do not score the reasoning, and a 4.4 M-parameter
-    model drifts to one stock cue under them (README, "Rare facts in stage-1")."""
+    decision sentence or without a reference cue. The paper's rewards do not score the reasoning, and the demo's
+    4.4 M-parameter model drifts to one stock cue under them (README, "A cue term in the GRPO reward")."""
     out = np.zeros(len(samples))
     for i, (p, ref) in enumerate(zip(_as_parsed(parsed), reference_decisions(samples))):
         got = parse_decision(p.think) if ref is not None and p.think else None

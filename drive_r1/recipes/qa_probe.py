@@ -6,10 +6,11 @@ stage-1 training, once with the real images and once with blank ones, and two th
   * greedy answers: the fraction that equal the reference exactly, overall, per domain (element recognition,
     traffic graph, ...) and per question text.
 Each is set beside the rate of always giving the question's most common val answer (`always_mode`). That is the
-bar a model that reads the images must clear, and per question also the mean recall over its answers
-(`recall`: always one of K answers scores 1/K, so a model that says "no" to every rare fact cannot hide behind the
-exact rate; one that answers its rare facts more often trades exact rate for it): stage-1 never sees blank images, so its blank-image score can fall
-far below it and make a model that only learnt the answer prior look as if it reads. Measured on the tiny demo's
+bar a model that reads the images must clear: stage-1 never sees blank images, so its blank-image score can fall
+far below it and make a model that only learnt the answer prior look as if it reads. Per question there is also
+the mean recall over its answers (`recall`): always one of K answers scores 1/K, so a model that says "no" to
+every rare fact cannot hide behind a high exact rate, and one that says its rare facts more often can trade exact
+rate for recall. Measured on the tiny demo's
 stage-1 model (200 val scenes): the light question 78 % (always-mode 62 %, blank 15 %), but the pedestrian, lead
 vehicle, brake-light, blocked-lane and bend questions at or below their always-mode rates.
 """

@@ -178,10 +178,15 @@ def answer_weights(samples: Sequence[PlanningSample], power: float) -> dict[tupl
     text, rare questions) weigh 1. Used by stage-1 (`qa_balance`): the LM must learn to *say* the rare facts too."""
     tasks = detector_tasks(samples)
     task_of, offsets = tasks.task_of(), tasks.offsets
-    counts = Counter(t for s in samples for _, t in tasks.labels(s, task_of))
-    w = balance_weights([counts[c] for c in range(offsets[-1])], offsets, power).tolist()
+    w = class_weights(tasks, [tasks.labels(s, task_of) for s in samples], power).tolist()
     return {(q, a): w[offsets[i] + k] for i, qs in enumerate(tasks.questions) for q in qs
             for k, a in enumerate(tasks.answers[i])}
+
+
+def class_weights(tasks: DetectorTasks, labels: Sequence[list[tuple[int, int]]], power: float) -> torch.Tensor:
+    """[C] `balance_weights` of the flat classes, counted over each sample's `DetectorTasks.labels`."""
+    counts = Counter(t for lab in labels for _, t in lab)
+    return balance_weights([counts[c] for c in range(tasks.offsets[-1])], tasks.offsets, power)
 
 
 class VisionStage(nn.Module):
@@ -231,8 +236,7 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     run = start_run(env, cfg, stage, optimizer, scheduler, None)
     lo, hi = shard_range(cfg.batch_size, env)
     offsets = tasks.offsets
-    counts = Counter(t for _, lab in labelled for _, t in lab)
-    class_weight = balance_weights([counts[c] for c in range(offsets[-1])], offsets, balance).to(device)
+    class_weight = class_weights(tasks, [lab for _, lab in labelled], balance).to(device)
     history: list[dict[str, float]] = []
 
     def batch(items):
