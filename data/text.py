@@ -25,29 +25,38 @@ SYSTEM_PROMPT = "You are a driving planner. Reason in <think></think>, then plan
 SYSTEM_PROMPT_NO_COT = "You are a driving planner. Plan in <trajectory></trajectory>."
 
 
-def format_points(points: Sequence[Sequence[float]]) -> str:
-    """[(x1, y1), (x2, y2), ...] with 2 decimals. -0.00 is written as 0.00."""
-    return "[" + ", ".join(f"({_fmt(x)}, {_fmt(y)})" for x, y in points) + "]"
+# Digits after the point in every waypoint a planner reads (the history) and writes (the plan). GPT-Driver writes 2;
+# a checkpoint records its own (`vlm.VLMConfig.waypoint_decimals`), and the tiny-vision preset trains with 1 (the
+# README's "One decimal" section measures why).
+WAYPOINT_DECIMALS = 2
+MAX_WAYPOINT_DECIMALS = 4
 
 
-def _fmt(v: float) -> str:
-    s = f"{v:.2f}"
-    return "0.00" if s == "-0.00" else s
+def format_points(points: Sequence[Sequence[float]], decimals: int = WAYPOINT_DECIMALS) -> str:
+    """[(x1, y1), (x2, y2), ...] with `decimals` digits after the point. -0.00 is written as 0.00."""
+    if not 1 <= decimals <= MAX_WAYPOINT_DECIMALS:
+        raise ValueError(f"waypoint decimals must be 1 to {MAX_WAYPOINT_DECIMALS}, got {decimals}")
+    return "[" + ", ".join(f"({_fmt(x, decimals)}, {_fmt(y, decimals)})" for x, y in points) + "]"
 
 
-def format_trajectory(points: Sequence[Sequence[float]]) -> str:
-    return f"{TRAJ_OPEN}{format_points(points)}{TRAJ_CLOSE}"
+def _fmt(v: float, decimals: int) -> str:
+    s = f"{v:.{decimals}f}"
+    return s[1:] if s.startswith("-") and not s.strip("-0.") else s
+
+
+def format_trajectory(points: Sequence[Sequence[float]], decimals: int = WAYPOINT_DECIMALS) -> str:
+    return f"{TRAJ_OPEN}{format_points(points, decimals)}{TRAJ_CLOSE}"
 
 
 def format_decision(meta_action: dict[str, str]) -> str:
     return f"{DECISION_PREFIX} {meta_action['lateral']}, {meta_action['longitudinal']}."
 
 
-def format_target(sample: PlanningSample, mode: str) -> str:
+def format_target(sample: PlanningSample, mode: str, decimals: int = WAYPOINT_DECIMALS) -> str:
     """The assistant target for `mode` in {'none', 'short', 'long'}."""
     if mode not in COT_MODES:
         raise ValueError(f"cot mode {mode!r} is not one of {list(COT_MODES)}")
-    traj = format_trajectory(sample.future)
+    traj = format_trajectory(sample.future, decimals)
     if mode == "none":
         return traj
     if mode not in sample.cot:
@@ -55,7 +64,7 @@ def format_target(sample: PlanningSample, mode: str) -> str:
     return f"{THINK_OPEN}{sample.cot[mode]}{THINK_CLOSE}\n{traj}"
 
 
-def format_user_prompt(sample: PlanningSample, with_images: bool = True) -> str:
+def format_user_prompt(sample: PlanningSample, with_images: bool = True, decimals: int = WAYPOINT_DECIMALS) -> str:
     """The user message: one image placeholder per camera, the ego status, the command and the history.
 
     The history is listed newest first and ends the message, so its k-th point sits a fixed number of tokens
@@ -74,6 +83,6 @@ def format_user_prompt(sample: PlanningSample, with_images: bool = True) -> str:
         f"- Acceleration: {st['accel']:.2f} m/s^2",
         f"- Yaw rate: {st['yaw_rate']:.3f} rad/s",
         f"Mission Goal: {sample.command}",
-        f"Historical Trajectory (last 2 seconds, newest first): {format_points(sample.ego_history[::-1])}",
+        f"Historical Trajectory (last 2 seconds, newest first): {format_points(sample.ego_history[::-1], decimals)}",
     ]
     return "\n".join(lines)

@@ -18,8 +18,8 @@ from vlm.grammar import FREE, trajectory_grammar, waypoint_automaton
 from vlm.sampler import SamplingParams
 
 
-def _accepts(text: str) -> bool:
-    trans, start, accept = waypoint_automaton()
+def _accepts(text: str, decimals: int = 2) -> bool:
+    trans, start, accept = waypoint_automaton(decimals=decimals)
     cur = start
     for ch in text:
         cur = trans.get((cur, ch))
@@ -47,6 +47,21 @@ def test_automaton_accepts_what_the_writer_writes_and_nothing_malformed():
         good[:-1],  # unclosed
     ]:
         assert not _accepts(bad), bad
+
+
+@pytest.mark.parametrize("decimals", [1, 3])
+def test_automaton_takes_the_checkpoints_decimals_and_only_those(decimals):
+    rng = random.Random(decimals)
+    for _ in range(100):
+        pts = [(rng.uniform(-999, 999), rng.uniform(-60, 60)) for _ in range(6)]
+        body = format_trajectory(pts, decimals)[len(TRAJ_OPEN) : -len(TRAJ_CLOSE)]
+        assert _accepts(body, decimals), body
+        assert not _accepts(body, 2), body  # every number has the wrong count of digits after the point
+    frac = "5" * decimals
+    one = f"[(6.{frac}, -0.{frac})" + "".join(f", ({k}.{frac}, 0.{frac})" for k in range(5)) + "]"
+    assert _accepts(one, decimals)
+    assert not _accepts(one.replace(f"6.{frac}", f"6.{frac}5", 1), decimals)  # one digit too many
+    assert not _accepts(one.replace(f"6.{frac}", "6.", 1), decimals)  # none
 
 
 # A hand vocabulary: specials, then pieces that split the list in different places.

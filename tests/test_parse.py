@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_rewards_helpers import sample
 
-from data.text import format_target, format_trajectory
+from data.text import format_points, format_target, format_trajectory
 from rewards.parse import STATUSES, parse_output
 
 PTS = [(1.0, 0.0), (2.0, -0.25), (3.5, 0.5), (5.0, 1.0), (6.5, 1.75), (8.0, 2.5)]
@@ -89,3 +89,16 @@ def test_think_kept_when_only_the_trajectory_fails():
 def test_format_trajectory_negative_zero_and_rounding():
     p = parse_output(format_trajectory([(-0.001, 0.004), (1.234, -5.678)] + [(0, 0)] * 4))
     np.testing.assert_array_equal(p.points[:2], [[0.0, 0.0], [1.23, -5.68]])
+
+
+def test_format_points_with_one_and_three_decimals():
+    pts = [(-0.04, 0.0), (6.26, -1.25), (-12.0, 3.14159)]
+    assert format_points(pts, 1) == "[(0.0, 0.0), (6.3, -1.2), (-12.0, 3.1)]"  # -0.04 -> 0.0, not -0.0
+    assert format_points(pts, 3) == "[(-0.040, 0.000), (6.260, -1.250), (-12.000, 3.142)]"
+    assert format_points(pts) == "[(-0.04, 0.00), (6.26, -1.25), (-12.00, 3.14)]"
+    p = parse_output(format_trajectory(pts * 2, 1))
+    np.testing.assert_array_equal(p.points[:3], [[0.0, 0.0], [6.3, -1.2], [-12.0, 3.1]])
+    for bad in (0, 5):
+        with pytest.raises(ValueError, match="decimals"):
+            format_points(pts, bad)
+

@@ -61,6 +61,47 @@ def test_vision_stage_with_a_frozen_vit_is_a_one_line_error(world, tmp_path):
     assert not (tmp_path / "v").exists()
 
 
+def test_waypoint_decimals_travel_with_the_checkpoint(world, tmp_path):
+    """A fresh model takes `model.waypoint_decimals` and saves it; a model started from it writes the same format
+    in its prompts and targets without being told; a checkpoint whose config does not say is GPT-Driver's 2."""
+    from data.text import format_points
+    from drive_r1.recipes.common import ImageStore, plan_prompt, waypoint_decimals
+    from drive_r1.recipes.sft import SFTRecipe, build_examples
+    from vlm.checkpoint import read_config
+
+    samples = read_samples(world / "train.jsonl")
+    one = ModelSection(preset="micro", vocab_size=512, waypoint_decimals=1)
+    model, tok = build_or_load(one, tokenizer_corpus(samples, waypoint_decimals(one)))
+    assert model.cfg.waypoint_decimals == 1
+    m1 = save_run_model(model, tok, tmp_path / "r1", "")
+    assert json.loads((m1 / "config.json").read_text())["waypoint_decimals"] == 1
+    child = ModelSection(init=str(m1))
+    assert waypoint_decimals(child) == 1
+    model, tok = build_or_load(child, [])
+    s = samples[0]
+    history = format_points(s.ego_history[::-1], 1)
+    assert history != format_points(s.ego_history[::-1], 2)
+    prompt = tok.decode(plan_prompt(s, tok, model, ImageStore(56), cot=False).input_ids)
+    assert history in prompt and format_points(s.ego_history[::-1], 2) not in prompt
+    recipe = SFTRecipe(stage="plan", target="none", model=child)
+    (_, target), *_ = build_examples(recipe, samples[:1], tok, model)
+    assert format_points(s.future, 1) in tok.decode(target)
+    # An explicit value overrides the init's; a config.json without the key (an older or a released one) reads 2.
+    assert waypoint_decimals(ModelSection(init=str(m1), waypoint_decimals=3)) == 3
+    raw = json.loads((m1 / "config.json").read_text())
+    raw.pop("waypoint_decimals", None)
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "config.json").write_text(json.dumps(raw))
+    assert read_config(tmp_path / "old" / "config.json")[0].waypoint_decimals == 2
+
+
+def test_bad_waypoint_decimals_is_a_one_line_error(world, tmp_path):
+    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
+                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
+                       "model.waypoint_decimals=7"), "model.waypoint_decimals", "7")
+    assert not (tmp_path / "v").exists()
+
+
 def test_missing_model_directory(world, tmp_path):
     one_line_error(cli("eval", "--model", str(tmp_path / "nope"), "--data", str(world / "val.jsonl")), "nope")
     one_line_error(cli("eval-qa", "--model", str(tmp_path / "nope"), "--data", str(world / "val.jsonl")), "nope")

@@ -1,7 +1,7 @@
 """Grammar-constrained decoding of the `<trajectory>` block: a token-level automaton held as two tensors.
 
 A character automaton for the waypoint list this project writes, `[(x1, y1), (x2, y2), ..., (x6, y6)]` with every
-number `-?D{1,3}.DD` (`data.text.format_trajectory`), is lifted to tokens once: for every automaton state and every
+number `-?D{1,3}.D…D` with the checkpoint's count of decimals (`data.text.format_trajectory`), is lifted to tokens once: for every automaton state and every
 vocabulary token, the token is allowed when each of its characters is a legal next character, and the state it ends
 in is recorded. Decoding then costs one gather and one masked fill per step, for all rows at once:
 
@@ -60,8 +60,9 @@ class TokenGrammar:
         return out
 
 
-def waypoint_automaton(n_points: int = 6) -> tuple[dict[tuple[int, str], int], int, int]:
-    """The character automaton of `[(x, y), ...]` with `n_points` pairs: ({(state, char): state}, start, accept).
+def waypoint_automaton(n_points: int = 6, decimals: int = 2) -> tuple[dict[tuple[int, str], int], int, int]:
+    """The character automaton of `[(x, y), ...]` with `n_points` pairs, each number with exactly `decimals` digits
+    after the point: ({(state, char): state}, start, accept).
 
     States are numbered from 1 (0 is kept for free text)."""
     trans: dict[tuple[int, str], int] = {}
@@ -81,20 +82,20 @@ def waypoint_automaton(n_points: int = 6) -> tuple[dict[tuple[int, str], int], i
             trans[(cur, ch)] = nxt
             cur = nxt
 
-    def number() -> None:  # -?D{1,INT_DIGITS}.DD
+    def number() -> None:  # -?D{1,INT_DIGITS}.D{decimals}
         nonlocal cur
         sign, ints = new(), [new() for _ in range(INT_DIGITS)]
-        frac1, frac2, out = new(), new(), new()
+        fracs, out = [new() for _ in range(decimals)], new()
         trans[(cur, "-")] = sign
         for d in DIGITS:
             trans[(cur, d)] = ints[0]
             trans[(sign, d)] = ints[0]
             for a, b in zip(ints, ints[1:]):
                 trans[(a, d)] = b
-            trans[(frac1, d)] = frac2
-            trans[(frac2, d)] = out
+            for a, b in zip(fracs, fracs[1:] + [out]):
+                trans[(a, d)] = b
         for i in ints:
-            trans[(i, ".")] = frac1
+            trans[(i, ".")] = fracs[0]
         cur = out
 
     for k in range(n_points):
@@ -108,11 +109,13 @@ def waypoint_automaton(n_points: int = 6) -> tuple[dict[tuple[int, str], int], i
 
 
 def trajectory_grammar(pieces: Sequence[str], open_id: int, close_id: int, stop_ids: Sequence[int],
-                       n_points: int = 6) -> TokenGrammar:
+                       n_points: int = 6, decimals: int = 2) -> TokenGrammar:
     """The token automaton for a vocabulary whose token i decodes to pieces[i] (special tokens by their names).
 
     open_id / close_id: the single tokens `<trajectory>` and `</trajectory>`; stop_ids: what may end the answer."""
-    trans, start, accept = waypoint_automaton(n_points)
+    if decimals < 1:
+        raise ValueError(f"waypoint decimals must be at least 1, got {decimals}")
+    trans, start, accept = waypoint_automaton(n_points, decimals)
     n_char = max(max(s for s, _ in trans), max(trans.values())) + 1  # 0 = free, 1 .. accept
     closed, n_states = n_char, n_char + 1  # after </trajectory>: only a stop token
     vocab = len(pieces)

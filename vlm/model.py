@@ -29,6 +29,9 @@ class VLMConfig:
     img_context_token_id: int = -1  # the <IMG_CONTEXT> id whose embeddings are replaced by image features
     pad_token_id: int = 0
     stop_token_ids: tuple[int, ...] = ()  # default stop tokens (e.g. <|im_end|>, <|endoftext|>)
+    # The planner text this checkpoint was trained on: digits after the point in each waypoint it reads and writes
+    # (`data.text.format_points`). 2 (GPT-Driver's) for a checkpoint whose config does not say.
+    waypoint_decimals: int = 2
 
     @property
     def image_tokens_per_image(self) -> int:
@@ -47,6 +50,7 @@ class VLMConfig:
             "img_context_token_id": self.img_context_token_id,
             "pad_token_id": self.pad_token_id,
             "stop_token_ids": list(self.stop_token_ids),
+            "waypoint_decimals": self.waypoint_decimals,
         }
 
     @classmethod
@@ -59,6 +63,7 @@ class VLMConfig:
                 img_context_token_id=d.get("img_context_token_id", -1),
                 pad_token_id=d.get("pad_token_id", 0),
                 stop_token_ids=tuple(d.get("stop_token_ids", ())),
+                waypoint_decimals=int(d.get("waypoint_decimals", 2)),
             )
         except TypeError as e:  # an unknown field name inside lm / vision
             raise ValueError(f"config.json: {e}") from None

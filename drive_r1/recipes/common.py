@@ -16,9 +16,16 @@ from typing import Sequence
 import torch
 
 from data.schema import PlanningSample, read_samples
-from data.text import SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, format_user_prompt
+from data.text import (
+    MAX_WAYPOINT_DECIMALS,
+    SYSTEM_PROMPT,
+    SYSTEM_PROMPT_NO_COT,
+    WAYPOINT_DECIMALS,
+    format_user_prompt,
+)
 from drive_r1.config import ConfigError, load_config
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
+from vlm.checkpoint import read_config
 from vlm.grammar import TokenGrammar, trajectory_grammar
 from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE, TRAJ_OPEN
 
@@ -35,6 +42,7 @@ class ModelSection:
     image_size: int = 0  # ViT input size of a fresh model; 0 = the preset's
     freeze_vision: bool = False  # keep the vision encoder (and its projector) fixed during training
     init_seed: int = 0  # seed of a fresh model's random weights
+    waypoint_decimals: int = 0  # digits after the point in each waypoint read and written, saved; 0 = init's (fresh: 2)
 
 
 @dataclass
@@ -75,10 +83,10 @@ class ImageStore:
         return torch.stack(out)
 
 
-def plan_messages(sample: PlanningSample, cot: bool, with_images: bool) -> list[dict]:
+def plan_messages(sample: PlanningSample, cot: bool, with_images: bool, decimals: int = WAYPOINT_DECIMALS) -> list[dict]:
     return [
         {"role": "system", "content": SYSTEM_PROMPT if cot else SYSTEM_PROMPT_NO_COT},
-        {"role": "user", "content": format_user_prompt(sample, with_images=with_images)},
+        {"role": "user", "content": format_user_prompt(sample, with_images=with_images, decimals=decimals)},
     ]
 
 
@@ -109,7 +117,7 @@ def plan_prompt(
     sample: PlanningSample, tok: Tokenizer, model: VLM, images: ImageStore, cot: bool, image_mode: str = "real"
 ) -> DrivePrompt:
     pix = images.pixels(sample, image_mode)
-    msgs = plan_messages(sample, cot, with_images=pix is not None)
+    msgs = plan_messages(sample, cot, with_images=pix is not None, decimals=model.cfg.waypoint_decimals)
     ids = encode_prompt(tok, msgs, model.cfg.image_tokens_per_image)
     return DrivePrompt(ids, pix, sample)
 
@@ -134,7 +142,9 @@ def fresh_model(section: ModelSection, tok: Tokenizer) -> VLM:
 
 
 def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VLM, Tokenizer]:
-    """The model to train: `init` loaded from disk, or a fresh `preset` with a loaded or newly trained tokenizer."""
+    """The model to train: `init` loaded from disk, or a fresh `preset` with a loaded or newly trained tokenizer.
+    `train_texts` (for the tokenizer) should be written with `waypoint_decimals(section)`."""
+    waypoint_decimals(section)  # a bad value fails before any work
     if section.init:
         model, tok = load_pretrained(section.init)
     else:
@@ -143,20 +153,34 @@ def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VL
         else:
             tok = Tokenizer.train_bpe(train_texts, section.vocab_size)
         model = fresh_model(section, tok)
+    if section.waypoint_decimals:
+        model.cfg.waypoint_decimals = section.waypoint_decimals
     if section.freeze_vision and model.vision_model is not None:
         model.vision_model.requires_grad_(False)
         model.mlp1.requires_grad_(False)
     return model, tok
 
 
-def tokenizer_corpus(samples: Sequence[PlanningSample]) -> list[str]:
+def waypoint_decimals(section: ModelSection) -> int:
+    """The waypoint decimals the model built from `section` will have. Reads only the init's config.json."""
+    d = section.waypoint_decimals
+    if not 0 <= d <= MAX_WAYPOINT_DECIMALS:
+        raise ConfigError(f"config key 'model.waypoint_decimals': {d} is not 0 (the init's) or 1 to {MAX_WAYPOINT_DECIMALS}")
+    if d:
+        return d
+    if section.init:
+        return read_config(Path(section.init) / "config.json")[0].waypoint_decimals
+    return WAYPOINT_DECIMALS
+
+
+def tokenizer_corpus(samples: Sequence[PlanningSample], decimals: int = WAYPOINT_DECIMALS) -> list[str]:
     """Every text a model of this project reads or writes, for BPE training."""
     from data.text import format_target
 
     texts = [SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, SYSTEM_PROMPT_QA]
     for s in samples:
-        texts.append(format_user_prompt(s))
-        texts.append(format_target(s, "none"))
+        texts.append(format_user_prompt(s, decimals=decimals))
+        texts.append(format_target(s, "none", decimals))
         texts += list(s.cot.values())
         texts += [qa_messages(s)[1]["content"], qa_answer_text(s)]
     return texts
@@ -228,9 +252,10 @@ def rank_zero() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
 
-def tokenizer_grammar(tok: Tokenizer) -> TokenGrammar:
-    """The `<trajectory>` block's token automaton (`vlm.grammar`) for this tokenizer. Both tags must be single tokens
-    (they are added tokens in this project's tokenizers); otherwise a ValueError says which is not."""
+def tokenizer_grammar(tok: Tokenizer, decimals: int = WAYPOINT_DECIMALS) -> TokenGrammar:
+    """The `<trajectory>` block's token automaton (`vlm.grammar`) for this tokenizer, numbers with `decimals` digits
+    after the point. Both tags must be single tokens (they are added tokens in this project's tokenizers); otherwise a
+    ValueError says which is not."""
     ids = {}
     for tag in (TRAJ_OPEN, TRAJ_CLOSE):
         try:
@@ -238,11 +263,11 @@ def tokenizer_grammar(tok: Tokenizer) -> TokenGrammar:
         except KeyError:
             raise ValueError(f"the trajectory grammar needs {tag} as one token; this tokenizer splits it") from None
     pieces = tok.decode_batch([[i] for i in range(tok.vocab_size)])
-    return trajectory_grammar(pieces, ids[TRAJ_OPEN], ids[TRAJ_CLOSE], stop_token_ids(tok))
+    return trajectory_grammar(pieces, ids[TRAJ_OPEN], ids[TRAJ_CLOSE], stop_token_ids(tok), decimals=decimals)
 
 
 __all__ = [
     "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "finish_run",
     "plan_prompt", "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids",
-    "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar",
+    "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar", "waypoint_decimals",
 ]

@@ -88,7 +88,7 @@ def run(recipe: GRPORecipe) -> list[dict]:
     images = ImageStore(image_size_of(model))
     prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
-    grammar = tokenizer_grammar(tok).to(env.device) if recipe.constrain_trajectory else None
+    grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
     history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards), recipe.train, env, grammar=grammar)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history

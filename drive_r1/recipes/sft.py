@@ -38,6 +38,7 @@ from drive_r1.recipes.common import (
     rank_zero,
     require,
     tokenizer_corpus,
+    waypoint_decimals,
 )
 from drive_r1.recipes.vision import answer_weights, detector_tasks, vision_train
 from grpo_core.config import SFTConfig
@@ -119,7 +120,7 @@ def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple]:
             mode = s.cot_mode
         blank = random.Random(f"{recipe.train.seed}:{s.id}").random() < recipe.image_dropout
         prompt = plan_prompt(s, tok, model, images, cot=mode != "none", image_mode="blank" if blank else "real")
-        examples.append((prompt, completion_ids(tok, format_target(s, mode))))
+        examples.append((prompt, completion_ids(tok, format_target(s, mode, model.cfg.waypoint_decimals))))
     if not examples:
         raise ConfigError(f"{recipe.data.train}: no training examples for stage {recipe.stage!r}")
     return examples
@@ -134,7 +135,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
         raise ConfigError("stage = 'vision' trains the vision encoder; set model.freeze_vision = false")
     val = read_samples(recipe.data.val, check_images=True) if recipe.stage == "vision" and recipe.data.val else []
     env = init_distributed(recipe.train.device, recipe.train.dist_timeout_s)
-    model, tok = build_or_load(recipe.model, tokenizer_corpus(samples))
+    model, tok = build_or_load(recipe.model, tokenizer_corpus(samples, waypoint_decimals(recipe.model)))
     model.to(env.device)
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
     if recipe.stage == "vision":
