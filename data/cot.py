@@ -1,7 +1,9 @@
 """RP-CoT and stage-1 QA written from scene facts (see `data.world.generate.scene_facts` for the keys).
 
-The long CoT walks the five domains in order, one labelled sentence each (LONG_LABELS), and ends with the decision
-line from `data.text.format_decision`. The short CoT is one sentence naming the decisive cue plus the decision line.
+Both CoTs open with the fact line (`fact_line`): what the six stage-1 perception questions ask, in their order,
+one short fixed-form clause each ("Light: red, 25 to 50 m ahead. Pedestrian: none. ..."). The long CoT then walks the
+five domains in order, one labelled sentence each (LONG_LABELS), and ends with the decision line from
+`data.text.format_decision`. The short CoT then has one sentence naming the decisive cue plus the decision line.
 Both say the visual fact the decision hinges on ("the traffic light shows red"), in one fixed phrasing per cue
 (CUE_TEMPLATES), so the text is right only when the image was read. The other sentences' phrasings are drawn with the
 caller's seeded generator, so a seed fixes the text.
@@ -212,19 +214,44 @@ def _targets(f: dict[str, Any]) -> str:
     return s[0].upper() + s[1:] + "."
 
 
+def fact_line(f: dict[str, Any]) -> str:
+    """The perception facts both CoTs open with, in the stage-1 questions' order: light, pedestrian, lead vehicle
+    (its distance and brake lights), lane, road. Each is a binary or few-way choice whose common answer ("none", "clear",
+    "straight") is what a model that cannot yet see the fact writes.
+
+    Why (generator 1.3; the README's "Facts first" section): without it, the CoT's first words chose among 16 cues,
+    and a model unsure of the image named a hazard that was not there. On a free road the tiny demo's short-only row
+    wrote "A pedestrian is crossing" or "A stopped construction vehicle blocks my lane" and planned a stop. With the
+    facts first it writes each fact the way stage-1 taught it to answer the same question."""
+    light = f["light"]
+    ped, lead, blocked = f["pedestrian"], f["lead"], f["blocked"]
+    parts = [
+        f"Light: {light['state']}, {distance_bracket(light['distance'])} ahead." if light else "Light: none.",
+        f"Pedestrian: {distance_bracket(ped['distance'])} ahead {ped['side']}." if ped else "Pedestrian: none.",
+    ]
+    if lead is None:
+        parts.append("Lead: none.")
+    else:  # brake lights are what the image shows, as the stage-1 brake question asks
+        parts.append(f"Lead: {distance_bracket(lead['distance'])} ahead{', braking' if lead['braking'] else ''}.")
+    parts.append(f"Lane: blocked {distance_bracket(blocked['distance'])} ahead." if blocked else "Lane: clear.")
+    parts.append("Road: straight." if f["bend"] == "straight" else f"Road: bends {f['bend']}.")
+    return " ".join(parts)
+
+
 def long_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
-    """Five labelled domain sentences in LONG_LABELS order, then the decision line."""
+    """The fact line, five labelled domain sentences in LONG_LABELS order, then the decision line."""
     know = _pick(rng, KNOWLEDGE[f["cue"]])
     cue = _cue_sentence(f)
     decide = f"{cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}."
     body = [know, _elements(f, rng), _graph(f), _targets(f), decide]
-    return " ".join(f"{label} {text}" for label, text in zip(LONG_LABELS, body)) + " " + format_decision(
-        f["meta_action"])
+    domains = " ".join(f"{label} {text}" for label, text in zip(LONG_LABELS, body))
+    return f"{fact_line(f)} {domains} {format_decision(f['meta_action'])}"
 
 
 def short_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
+    """The fact line, one sentence naming the decisive cue and the action, then the decision line."""
     cue = _cue_sentence(f)
-    return f"{cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}. {format_decision(f['meta_action'])}"
+    return f"{fact_line(f)} {cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}. {format_decision(f['meta_action'])}"
 
 
 def _qa_light(f, rng):

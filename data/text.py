@@ -64,14 +64,21 @@ def format_target(sample: PlanningSample, mode: str, decimals: int = WAYPOINT_DE
     return f"{THINK_OPEN}{sample.cot[mode]}{THINK_CLOSE}\n{traj}"
 
 
-def format_user_prompt(sample: PlanningSample, with_images: bool = True, decimals: int = WAYPOINT_DECIMALS) -> str:
-    """The user message: one image placeholder per camera, the ego status, the command and the history.
+def format_user_prompt(sample: PlanningSample, with_images: bool = True, decimals: int = WAYPOINT_DECIMALS,
+                       cv_plan: bool = False) -> str:
+    """The user message: one image placeholder per camera, the ego status, the command and the history; with
+    `cv_plan`, then the constant-velocity plan (`data.baselines.constant_velocity`, the last history step repeated).
 
     The history is listed newest first and ends the message, so its k-th point sits a fixed number of tokens
     before the k-th future waypoint the model writes (every point is the same run of tokens), and under constant
     velocity the k-th future point mirrors the k-th past one. Measured on the tiny preset (no-CoT model, 200 val
     samples): val NLL per target 72 -> 41 nats (train 43 -> 42, so a memorisation gap closed), L2 Avg 1.30 -> 1.20 m.
     With `with_images=False` the placeholders are left out: the no-image ablation sees only the text.
+
+    The constant-velocity plan is a function of the history, so it adds no information; it spares a small LM the
+    arithmetic of extrapolating it, which a model trained from random weights in minutes does not learn (README,
+    "The constant-velocity plan in the prompt"). The plan's k-th point then sits a fixed number of tokens before
+    the k-th waypoint of a no-CoT answer.
     """
     st = sample.ego_status
     lines = []
@@ -85,4 +92,8 @@ def format_user_prompt(sample: PlanningSample, with_images: bool = True, decimal
         f"Mission Goal: {sample.command}",
         f"Historical Trajectory (last 2 seconds, newest first): {format_points(sample.ego_history[::-1], decimals)}",
     ]
+    if cv_plan:
+        from .baselines import constant_velocity
+
+        lines.append(f"Constant-velocity plan: {format_points(constant_velocity(sample), decimals)}")
     return "\n".join(lines)

@@ -5,7 +5,7 @@ import re
 import numpy as np
 import pytest
 
-from data.cot import BRACKETS, FAR, LONG_LABELS, distance_bracket, long_cot, qa_pairs, short_cot
+from data.cot import BRACKETS, FAR, LONG_LABELS, distance_bracket, fact_line, long_cot, qa_pairs, short_cot
 from data.schema import QA_DOMAINS
 from data.text import format_decision
 from data.world import synth_sample
@@ -28,15 +28,51 @@ def test_long_cot_walks_the_five_domains_in_order(items):
         pos = [text.find(label) for label in LONG_LABELS]
         assert all(p >= 0 for p in pos) and pos == sorted(pos), text
         assert text.endswith(format_decision(it.sample.meta_action))
-        assert len(text.split()) <= 90, (len(text.split()), text)
+        assert len(text.split()) <= 100, (len(text.split()), text)
 
 
 def test_short_cot_is_short_and_ends_with_the_decision(items):
     for it in items:
         text = it.sample.cot["short"]
         assert text.endswith(format_decision(it.sample.meta_action))
-        assert len(text.split()) <= 25, text
-        assert 1 <= len(re.findall(r"[.!?](\s|$)", text)) <= 2, text
+        rest = text.removeprefix(fact_line(it.facts) + " ")
+        assert rest != text and len(rest.split()) <= 25, text
+        assert 1 <= len(re.findall(r"[.!?](\s|$)", rest)) <= 2, text
+
+
+def test_fact_line_by_hand():
+    f = {"light": {"state": "red", "distance": 30.0}, "pedestrian": None, "blocked": None, "bend": "left",
+         "lead": {"distance": 12.0, "braking": True, "stopped": False, "category": "car"}}
+    assert fact_line(f) == ("Light: red, 25 to 50 m ahead. Pedestrian: none. Lead: 10 to 25 m ahead, braking. "
+                            "Lane: clear. Road: bends left.")
+    f = {"light": None, "pedestrian": {"distance": 8.0, "side": "in the ego lane"}, "lead": None, "bend": "straight",
+         "blocked": {"distance": 60.0, "category": "trailer"}}
+    assert fact_line(f) == ("Light: none. Pedestrian: within 10 m ahead in the ego lane. Lead: none. "
+                            "Lane: blocked more than 50 m ahead. Road: straight.")
+
+
+def test_both_cots_open_with_facts_that_agree_with_the_qa_answers(items):
+    """The fact line says what the stage-1 answers say, question by question (so stage-1 taught the same facts)."""
+    seen = set()
+    for it in items:
+        facts = fact_line(it.facts)
+        assert it.sample.cot["short"].startswith(facts + " ") and it.sample.cot["long"].startswith(facts + " ")
+        light, ped, lead, braking, lane, road = (qa["a"] for qa in it.sample.qa[:6])
+        parts = dict(p.split(": ", 1) for p in facts.split(". "))
+        assert (parts["Light"] == "none") == light.startswith("There is no")
+        if not light.startswith("There is no"):
+            assert parts["Light"].split(",")[0] == light.removeprefix("It is ").rstrip(".")
+        assert (parts["Pedestrian"] == "none") == ped.startswith("No"), (facts, ped)
+        if ped.startswith("Yes"):
+            assert parts["Pedestrian"] == ped.removeprefix("Yes, ").rstrip(".")
+        assert (parts["Lead"] == "none") == lead.startswith("There is no")
+        if parts["Lead"] != "none":
+            assert parts["Lead"].startswith(lead.removeprefix("It is ").rstrip("."))
+            assert ("braking" in parts["Lead"]) == braking.startswith("Yes")
+        assert (parts["Lane"] == "clear") == ("clear" in lane)
+        assert (parts["Road"].rstrip(".") == "straight") == (road == "It runs straight."), (facts, road)
+        seen |= {k for k, v in parts.items() if v.rstrip(".") not in ("none", "clear", "straight")}
+    assert seen == {"Light", "Pedestrian", "Lead", "Lane", "Road"}, seen
 
 
 CUE_WORDS = {  # the visual fact each decisive cue must be named by
@@ -120,7 +156,8 @@ def test_one_phrasing_per_cue_and_no_two_cues_open_alike(items):
         for mode in ("short", "long"):
             text = it.sample.cot[mode]
             (fam, *_), _ = parse_decision(text)
-            clause = text[text.rfind(LONG_LABELS[-1]) + len(LONG_LABELS[-1]):] if mode == "long" else text
+            clause = (text[text.rfind(LONG_LABELS[-1]) + len(LONG_LABELS[-1]):] if mode == "long"
+                      else text.removeprefix(fact_line(it.facts) + " "))
             clause = clause.strip().split(", so I ")[0]
             assert _template_regex(CUE_TEMPLATES[fam][0]).fullmatch(clause), (fam, clause)
             group = "pedestrian" if fam.startswith("pedestrian") else fam

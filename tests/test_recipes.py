@@ -61,28 +61,35 @@ def test_vision_stage_with_a_frozen_vit_is_a_one_line_error(world, tmp_path):
     assert not (tmp_path / "v").exists()
 
 
-def test_waypoint_decimals_travel_with_the_checkpoint(world, tmp_path):
-    """A fresh model takes `model.waypoint_decimals` and saves it; a model started from it writes the same format
-    in its prompts and targets without being told; a checkpoint whose config does not say is GPT-Driver's 2."""
+def test_the_planner_text_format_travels_with_the_checkpoint(world, tmp_path):
+    """A fresh model takes `model.waypoint_decimals` and `model.cv_plan` and saves them; a model started from it
+    writes the same format in its prompts and targets without being told; a checkpoint whose config does not say
+    is GPT-Driver's: 2 decimals, no constant-velocity plan."""
+    from data.baselines import constant_velocity
     from data.text import format_points
-    from drive_r1.recipes.common import ImageStore, plan_prompt, waypoint_decimals
+    from drive_r1.recipes.common import ImageStore, cv_plan, plan_prompt, waypoint_decimals
     from drive_r1.recipes.sft import SFTRecipe, build_examples
     from vlm.checkpoint import read_config
 
     samples = read_samples(world / "train.jsonl")
-    one = ModelSection(preset="micro", vocab_size=512, waypoint_decimals=1)
+    one = ModelSection(preset="micro", vocab_size=512, waypoint_decimals=1, cv_plan="yes")
     model, tok = build_or_load(one, tokenizer_corpus(samples, waypoint_decimals(one)))
-    assert model.cfg.waypoint_decimals == 1
+    assert model.cfg.waypoint_decimals == 1 and model.cfg.cv_plan_prompt
     m1 = save_run_model(model, tok, tmp_path / "r1", "")
-    assert json.loads((m1 / "config.json").read_text())["waypoint_decimals"] == 1
+    saved = json.loads((m1 / "config.json").read_text())
+    assert saved["waypoint_decimals"] == 1 and saved["cv_plan_prompt"] is True
     child = ModelSection(init=str(m1))
-    assert waypoint_decimals(child) == 1
+    assert waypoint_decimals(child) == 1 and cv_plan(child)
     model, tok = build_or_load(child, [])
     s = samples[0]
     history = format_points(s.ego_history[::-1], 1)
     assert history != format_points(s.ego_history[::-1], 2)
     prompt = tok.decode(plan_prompt(s, tok, model, ImageStore(56), cot=False).input_ids)
     assert history in prompt and format_points(s.ego_history[::-1], 2) not in prompt
+    assert prompt.endswith(f"Constant-velocity plan: {format_points(constant_velocity(s), 1)}<|im_end|>"
+                           "<|im_start|>assistant\n"), prompt[-200:]
+    model_off, tok = build_or_load(ModelSection(init=str(m1), cv_plan="no"), [])
+    assert "Constant-velocity" not in tok.decode(plan_prompt(s, tok, model_off, ImageStore(56), cot=False).input_ids)
     recipe = SFTRecipe(stage="plan", target="none", model=child)
     (_, target), *_ = build_examples(recipe, samples[:1], tok, model)
     assert format_points(s.future, 1) in tok.decode(target)
@@ -90,15 +97,20 @@ def test_waypoint_decimals_travel_with_the_checkpoint(world, tmp_path):
     assert waypoint_decimals(ModelSection(init=str(m1), waypoint_decimals=3)) == 3
     raw = json.loads((m1 / "config.json").read_text())
     raw.pop("waypoint_decimals", None)
+    raw.pop("cv_plan_prompt", None)
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "config.json").write_text(json.dumps(raw))
-    assert read_config(tmp_path / "old" / "config.json")[0].waypoint_decimals == 2
+    old = read_config(tmp_path / "old" / "config.json")[0]
+    assert old.waypoint_decimals == 2 and not old.cv_plan_prompt
 
 
 def test_bad_waypoint_decimals_is_a_one_line_error(world, tmp_path):
     one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
                        f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
                        "model.waypoint_decimals=7"), "model.waypoint_decimals", "7")
+    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
+                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
+                       "model.cv_plan=maybe"), "model.cv_plan", "maybe")
     assert not (tmp_path / "v").exists()
 
 

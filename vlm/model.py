@@ -32,6 +32,7 @@ class VLMConfig:
     # The planner text this checkpoint was trained on: digits after the point in each waypoint it reads and writes
     # (`data.text.format_points`). 2 (GPT-Driver's) for a checkpoint whose config does not say.
     waypoint_decimals: int = 2
+    cv_plan_prompt: bool = False  # its planning prompt ends with the constant-velocity plan (data.text)
 
     @property
     def image_tokens_per_image(self) -> int:
@@ -51,6 +52,7 @@ class VLMConfig:
             "pad_token_id": self.pad_token_id,
             "stop_token_ids": list(self.stop_token_ids),
             "waypoint_decimals": self.waypoint_decimals,
+            "cv_plan_prompt": self.cv_plan_prompt,
         }
 
     @classmethod
@@ -64,6 +66,7 @@ class VLMConfig:
                 pad_token_id=d.get("pad_token_id", 0),
                 stop_token_ids=tuple(d.get("stop_token_ids", ())),
                 waypoint_decimals=int(d.get("waypoint_decimals", 2)),
+                cv_plan_prompt=bool(d.get("cv_plan_prompt", False)),
             )
         except TypeError as e:  # an unknown field name inside lm / vision
             raise ValueError(f"config.json: {e}") from None

@@ -17,7 +17,8 @@ from .generate import WorldSample, generate
 from .render import CAMERAS, render_cameras
 
 # 1.1: BEV zoomed in sideways, larger light cues; one QA set for all. 1.2: one phrasing per CoT cue (data.cot)
-GENERATOR_VERSION = "1.2.0"
+# 1.3: both CoTs open with the perception facts (data.cot.fact_line)
+GENERATOR_VERSION = "1.3.0"
 SPLIT_IDS = {"train": 0, "val": 1}  # separate random streams, so val never repeats a train scene
 
 

@@ -43,6 +43,7 @@ class ModelSection:
     freeze_vision: bool = False  # keep the vision encoder (and its projector) fixed during training
     init_seed: int = 0  # seed of a fresh model's random weights
     waypoint_decimals: int = 0  # digits after the point in each waypoint read and written, saved; 0 = init's (fresh: 2)
+    cv_plan: str = ""  # "yes" / "no": the planning prompt ends with the constant-velocity plan, saved; "" = init's (fresh: no)
 
 
 @dataclass
@@ -83,11 +84,10 @@ class ImageStore:
         return torch.stack(out)
 
 
-def plan_messages(sample: PlanningSample, cot: bool, with_images: bool, decimals: int = WAYPOINT_DECIMALS) -> list[dict]:
-    return [
-        {"role": "system", "content": SYSTEM_PROMPT if cot else SYSTEM_PROMPT_NO_COT},
-        {"role": "user", "content": format_user_prompt(sample, with_images=with_images, decimals=decimals)},
-    ]
+def plan_messages(sample: PlanningSample, cot: bool, with_images: bool, decimals: int = WAYPOINT_DECIMALS,
+                  cv_plan: bool = False) -> list[dict]:
+    user = format_user_prompt(sample, with_images=with_images, decimals=decimals, cv_plan=cv_plan)
+    return [{"role": "system", "content": SYSTEM_PROMPT if cot else SYSTEM_PROMPT_NO_COT}, {"role": "user", "content": user}]
 
 
 def qa_messages(sample: PlanningSample) -> list[dict]:
@@ -117,7 +117,8 @@ def plan_prompt(
     sample: PlanningSample, tok: Tokenizer, model: VLM, images: ImageStore, cot: bool, image_mode: str = "real"
 ) -> DrivePrompt:
     pix = images.pixels(sample, image_mode)
-    msgs = plan_messages(sample, cot, with_images=pix is not None, decimals=model.cfg.waypoint_decimals)
+    msgs = plan_messages(sample, cot, with_images=pix is not None, decimals=model.cfg.waypoint_decimals,
+                         cv_plan=model.cfg.cv_plan_prompt)
     ids = encode_prompt(tok, msgs, model.cfg.image_tokens_per_image)
     return DrivePrompt(ids, pix, sample)
 
@@ -144,7 +145,8 @@ def fresh_model(section: ModelSection, tok: Tokenizer) -> VLM:
 def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VLM, Tokenizer]:
     """The model to train: `init` loaded from disk, or a fresh `preset` with a loaded or newly trained tokenizer.
     `train_texts` (for the tokenizer) should be written with `waypoint_decimals(section)`."""
-    waypoint_decimals(section)  # a bad value fails before any work
+    waypoint_decimals(section)  # bad values fail before any work
+    cv_plan(section)
     if section.init:
         model, tok = load_pretrained(section.init)
     else:
@@ -155,6 +157,8 @@ def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VL
         model = fresh_model(section, tok)
     if section.waypoint_decimals:
         model.cfg.waypoint_decimals = section.waypoint_decimals
+    if section.cv_plan:
+        model.cfg.cv_plan_prompt = section.cv_plan == "yes"
     if section.freeze_vision and model.vision_model is not None:
         model.vision_model.requires_grad_(False)
         model.mlp1.requires_grad_(False)
@@ -173,13 +177,22 @@ def waypoint_decimals(section: ModelSection) -> int:
     return WAYPOINT_DECIMALS
 
 
+def cv_plan(section: ModelSection) -> bool:
+    """Whether the model built from `section` ends its planning prompt with the constant-velocity plan."""
+    if section.cv_plan not in ("", "yes", "no"):
+        raise ConfigError(f"config key 'model.cv_plan': {section.cv_plan!r} is not \"yes\", \"no\" or \"\" (the init's)")
+    if section.cv_plan:
+        return section.cv_plan == "yes"
+    return bool(section.init) and read_config(Path(section.init) / "config.json")[0].cv_plan_prompt
+
+
 def tokenizer_corpus(samples: Sequence[PlanningSample], decimals: int = WAYPOINT_DECIMALS) -> list[str]:
     """Every text a model of this project reads or writes, for BPE training."""
     from data.text import format_target
 
     texts = [SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, SYSTEM_PROMPT_QA]
     for s in samples:
-        texts.append(format_user_prompt(s, decimals=decimals))
+        texts.append(format_user_prompt(s, decimals=decimals, cv_plan=True))
         texts.append(format_target(s, "none", decimals))
         texts += list(s.cot.values())
         texts += [qa_messages(s)[1]["content"], qa_answer_text(s)]
@@ -269,5 +282,5 @@ def tokenizer_grammar(tok: Tokenizer, decimals: int = WAYPOINT_DECIMALS) -> Toke
 __all__ = [
     "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "finish_run",
     "plan_prompt", "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids",
-    "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar", "waypoint_decimals",
+    "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar", "waypoint_decimals", "cv_plan",
 ]
