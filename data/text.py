@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+from .baselines import constant_velocity
 from .schema import COT_MODES, PlanningSample
 
 THINK_OPEN, THINK_CLOSE = "<think>", "</think>"
@@ -25,9 +26,9 @@ SYSTEM_PROMPT = "You are a driving planner. Reason in <think></think>, then plan
 SYSTEM_PROMPT_NO_COT = "You are a driving planner. Plan in <trajectory></trajectory>."
 
 
-# Digits after the point in every waypoint a planner reads (the history) and writes (the plan). GPT-Driver writes 2;
-# a checkpoint records its own (`vlm.VLMConfig.waypoint_decimals`), and the tiny-vision preset trains with 1 (the
-# README's "One decimal" section measures why).
+# Digits after the point in every waypoint a planner reads (the history) and writes (the plan). GPT-Driver writes 2,
+# and so do all presets; a checkpoint records its own (`vlm.VLMConfig.waypoint_decimals`). One decimal was tried on
+# tiny-vision and not kept (README, "Tried and not kept: one decimal").
 WAYPOINT_DECIMALS = 2
 MAX_WAYPOINT_DECIMALS = 4
 
@@ -69,10 +70,11 @@ def format_user_prompt(sample: PlanningSample, with_images: bool = True, decimal
     """The user message: one image placeholder per camera, the ego status, the command and the history; with
     `cv_plan`, then the constant-velocity plan (`data.baselines.constant_velocity`, the last history step repeated).
 
-    The history is listed newest first and ends the message, so its k-th point sits a fixed number of tokens
-    before the k-th future waypoint the model writes (every point is the same run of tokens), and under constant
-    velocity the k-th future point mirrors the k-th past one. Measured on the tiny preset (no-CoT model, 200 val
-    samples): val NLL per target 72 -> 41 nats (train 43 -> 42, so a memorisation gap closed), L2 Avg 1.30 -> 1.20 m.
+    The history is listed newest first and ends the message (but for the constant-velocity plan), so its k-th
+    point sits a fixed number of tokens before the k-th future waypoint the model writes (every point is the same
+    run of tokens), and under constant velocity the k-th future point mirrors the k-th past one. Measured on the
+    tiny preset (no-CoT model, 200 val samples): val NLL per target 72 -> 41 nats (train 43 -> 42, so a
+    memorisation gap closed), L2 Avg 1.30 -> 1.20 m.
     With `with_images=False` the placeholders are left out: the no-image ablation sees only the text.
 
     The constant-velocity plan is a function of the history, so it adds no information; it spares a small LM the
@@ -93,7 +95,5 @@ def format_user_prompt(sample: PlanningSample, with_images: bool = True, decimal
         f"Historical Trajectory (last 2 seconds, newest first): {format_points(sample.ego_history[::-1], decimals)}",
     ]
     if cv_plan:
-        from .baselines import constant_velocity
-
         lines.append(f"Constant-velocity plan: {format_points(constant_velocity(sample), decimals)}")
     return "\n".join(lines)

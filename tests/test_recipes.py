@@ -67,20 +67,20 @@ def test_the_planner_text_format_travels_with_the_checkpoint(world, tmp_path):
     is GPT-Driver's: 2 decimals, no constant-velocity plan."""
     from data.baselines import constant_velocity
     from data.text import format_points
-    from drive_r1.recipes.common import ImageStore, cv_plan, plan_prompt, waypoint_decimals
+    from drive_r1.recipes.common import ImageStore, plan_prompt
     from drive_r1.recipes.sft import SFTRecipe, build_examples
     from vlm.checkpoint import read_config
 
     samples = read_samples(world / "train.jsonl")
     one = ModelSection(preset="micro", vocab_size=512, waypoint_decimals=1, cv_plan="yes")
-    model, tok = build_or_load(one, tokenizer_corpus(samples, waypoint_decimals(one)))
+    model, tok = build_or_load(one, tokenizer_corpus(samples, 1))
     assert model.cfg.waypoint_decimals == 1 and model.cfg.cv_plan_prompt
     m1 = save_run_model(model, tok, tmp_path / "r1", "")
     saved = json.loads((m1 / "config.json").read_text())
     assert saved["waypoint_decimals"] == 1 and saved["cv_plan_prompt"] is True
     child = ModelSection(init=str(m1))
-    assert waypoint_decimals(child) == 1 and cv_plan(child)
     model, tok = build_or_load(child, [])
+    assert model.cfg.waypoint_decimals == 1 and model.cfg.cv_plan_prompt
     s = samples[0]
     history = format_points(s.ego_history[::-1], 1)
     assert history != format_points(s.ego_history[::-1], 2)
@@ -94,7 +94,7 @@ def test_the_planner_text_format_travels_with_the_checkpoint(world, tmp_path):
     (_, target), *_ = build_examples(recipe, samples[:1], tok, model)
     assert format_points(s.future, 1) in tok.decode(target)
     # An explicit value overrides the init's; a config.json without the key (an older or a released one) reads 2.
-    assert waypoint_decimals(ModelSection(init=str(m1), waypoint_decimals=3)) == 3
+    assert build_or_load(ModelSection(init=str(m1), waypoint_decimals=3), [])[0].cfg.waypoint_decimals == 3
     raw = json.loads((m1 / "config.json").read_text())
     raw.pop("waypoint_decimals", None)
     raw.pop("cv_plan_prompt", None)

@@ -1,8 +1,8 @@
 """Grammar-constrained decoding of the `<trajectory>` block: a token-level automaton held as two tensors.
 
 A character automaton for the waypoint list this project writes, `[(x1, y1), (x2, y2), ..., (x6, y6)]` with every
-number `-?D{1,3}.D…D` with the checkpoint's count of decimals (`data.text.format_trajectory`), is lifted to tokens once: for every automaton state and every
-vocabulary token, the token is allowed when each of its characters is a legal next character, and the state it ends
+number `-?D{1,3}.D…D` with the checkpoint's count of decimals (`data.text.format_trajectory`), is lifted to tokens
+once: for every automaton state and every vocabulary token, the token is allowed when each of its characters is a legal next character, and the state it ends
 in is recorded. Decoding then costs one gather and one masked fill per step, for all rows at once:
 
     logits = logits.masked_fill(~allowed[state], -inf)      # allowed [S, V] bool, state [B] long

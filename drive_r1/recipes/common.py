@@ -25,7 +25,6 @@ from data.text import (
 )
 from drive_r1.config import ConfigError, load_config
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
-from vlm.checkpoint import read_config
 from vlm.grammar import TokenGrammar, trajectory_grammar
 from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE, TRAJ_OPEN
 
@@ -87,7 +86,8 @@ class ImageStore:
 def plan_messages(sample: PlanningSample, cot: bool, with_images: bool, decimals: int = WAYPOINT_DECIMALS,
                   cv_plan: bool = False) -> list[dict]:
     user = format_user_prompt(sample, with_images=with_images, decimals=decimals, cv_plan=cv_plan)
-    return [{"role": "system", "content": SYSTEM_PROMPT if cot else SYSTEM_PROMPT_NO_COT}, {"role": "user", "content": user}]
+    system = SYSTEM_PROMPT if cot else SYSTEM_PROMPT_NO_COT
+    return [{"role": "system", "content": system}, {"role": "user", "content": user}]
 
 
 def qa_messages(sample: PlanningSample) -> list[dict]:
@@ -144,9 +144,9 @@ def fresh_model(section: ModelSection, tok: Tokenizer) -> VLM:
 
 def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VLM, Tokenizer]:
     """The model to train: `init` loaded from disk, or a fresh `preset` with a loaded or newly trained tokenizer.
-    `train_texts` (for the tokenizer) should be written with `waypoint_decimals(section)`."""
-    waypoint_decimals(section)  # bad values fail before any work
-    cv_plan(section)
+    `train_texts` is read only to train a tokenizer (no `init`, no `tokenizer`). The section's text format keys
+    (`waypoint_decimals`, `cv_plan`) override the init's when set; the model carries them into its checkpoint."""
+    check_text_format(section)  # before any work
     if section.init:
         model, tok = load_pretrained(section.init)
     else:
@@ -165,29 +165,20 @@ def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VL
     return model, tok
 
 
-def waypoint_decimals(section: ModelSection) -> int:
-    """The waypoint decimals the model built from `section` will have. Reads only the init's config.json."""
+def check_text_format(section: ModelSection) -> None:
+    """A ConfigError naming the key when `waypoint_decimals` or `cv_plan` has a value it cannot take."""
     d = section.waypoint_decimals
     if not 0 <= d <= MAX_WAYPOINT_DECIMALS:
-        raise ConfigError(f"config key 'model.waypoint_decimals': {d} is not 0 (the init's) or 1 to {MAX_WAYPOINT_DECIMALS}")
-    if d:
-        return d
-    if section.init:
-        return read_config(Path(section.init) / "config.json")[0].waypoint_decimals
-    return WAYPOINT_DECIMALS
-
-
-def cv_plan(section: ModelSection) -> bool:
-    """Whether the model built from `section` ends its planning prompt with the constant-velocity plan."""
+        raise ConfigError(f"config key 'model.waypoint_decimals': {d} is not 0 (the init's) "
+                          f"or 1 to {MAX_WAYPOINT_DECIMALS}")
     if section.cv_plan not in ("", "yes", "no"):
-        raise ConfigError(f"config key 'model.cv_plan': {section.cv_plan!r} is not \"yes\", \"no\" or \"\" (the init's)")
-    if section.cv_plan:
-        return section.cv_plan == "yes"
-    return bool(section.init) and read_config(Path(section.init) / "config.json")[0].cv_plan_prompt
+        raise ConfigError(f"config key 'model.cv_plan': {section.cv_plan!r} is not "
+                          "\"yes\", \"no\" or \"\" (the init's)")
 
 
 def tokenizer_corpus(samples: Sequence[PlanningSample], decimals: int = WAYPOINT_DECIMALS) -> list[str]:
-    """Every text a model of this project reads or writes, for BPE training."""
+    """Every text a model of this project reads or writes, for BPE training. The prompts include the
+    constant-velocity line, so one tokenizer fits a prompt with or without it."""
     from data.text import format_target
 
     texts = [SYSTEM_PROMPT, SYSTEM_PROMPT_NO_COT, SYSTEM_PROMPT_QA]
@@ -282,5 +273,5 @@ def tokenizer_grammar(tok: Tokenizer, decimals: int = WAYPOINT_DECIMALS) -> Toke
 __all__ = [
     "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "finish_run",
     "plan_prompt", "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids",
-    "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar", "waypoint_decimals", "cv_plan",
+    "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar", "check_text_format",
 ]

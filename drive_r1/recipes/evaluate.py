@@ -106,7 +106,8 @@ def generate_predictions(
     mine = list(range(rank, len(samples), world))
     images = ImageStore(image_size_of(model))
     device = model.output_embedding().device
-    grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(device) if constrain else None  # on the device once, not once per batch
+    # on the device once, not once per batch
+    grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(device) if constrain else None
     params = SamplingParams(max_new_tokens=max_new_tokens, greedy=True, stop_token_ids=stop_token_ids(tok),
                             number_values=tok.number_values() if numbers == "median" else None, grammar=grammar)
     out: dict[int, str] = {}

@@ -20,7 +20,7 @@ from bisect import bisect_left
 from dataclasses import dataclass, field
 
 from data.schema import read_samples
-from data.text import format_target
+from data.text import WAYPOINT_DECIMALS, format_target
 from drive_r1.config import ConfigError, to_toml
 from drive_r1.recipes.common import (
     DataSection,
@@ -28,6 +28,7 @@ from drive_r1.recipes.common import (
     ImageStore,
     ModelSection,
     build_or_load,
+    check_text_format,
     completion_ids,
     finish_run,
     image_size_of,
@@ -38,7 +39,6 @@ from drive_r1.recipes.common import (
     rank_zero,
     require,
     tokenizer_corpus,
-    waypoint_decimals,
 )
 from drive_r1.recipes.vision import answer_weights, detector_tasks, vision_train
 from grpo_core.config import SFTConfig
@@ -135,7 +135,10 @@ def run(recipe: SFTRecipe) -> list[dict]:
         raise ConfigError("stage = 'vision' trains the vision encoder; set model.freeze_vision = false")
     val = read_samples(recipe.data.val, check_images=True) if recipe.stage == "vision" and recipe.data.val else []
     env = init_distributed(recipe.train.device, recipe.train.dist_timeout_s)
-    model, tok = build_or_load(recipe.model, tokenizer_corpus(samples, waypoint_decimals(recipe.model)))
+    check_text_format(recipe.model)
+    fresh_tokenizer = not (recipe.model.init or recipe.model.tokenizer)
+    corpus = tokenizer_corpus(samples, recipe.model.waypoint_decimals or WAYPOINT_DECIMALS) if fresh_tokenizer else []
+    model, tok = build_or_load(recipe.model, corpus)
     model.to(env.device)
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
     if recipe.stage == "vision":
