@@ -95,9 +95,12 @@ class GRPOConfig(TrainConfig):
 class SFTConfig(TrainConfig):
     batch_size: int = 16  # global (prompt, completion) examples per optimizer step, all ranks together
     lr: float = 1e-5
+    number_loss: float = 0.0  # weight of E_p|v - v*| added at each number target (grpo_core/numbers.py); 0 = off
 
     def validate(self) -> None:
         super().validate()
+        if self.number_loss < 0:
+            raise ValueError(f"config key 'number_loss' must be >= 0, got {self.number_loss}")
         if self.batch_size < 1:
             raise ValueError(f"config key 'batch_size' must be >= 1, got {self.batch_size}")
 

@@ -19,8 +19,9 @@ import torch
 
 from grpo_core.config import SFTConfig
 from grpo_core.dist import DistEnv, init_distributed, reduce_sums, shard_range
+from grpo_core.logprobs import completion_logprobs
 from grpo_core.losses import masked_sum
-from grpo_core.rollout import policy_logprobs
+from grpo_core.numbers import NumberTokens, number_token_loss
 from grpo_core.train_common import (
     autocast,
     build_optimizer,
@@ -79,10 +80,14 @@ def sft_train(
     cfg: SFTConfig,
     env: DistEnv | None = None,
     pad_id: int = 0,
+    numbers: NumberTokens | None = None,
 ) -> list[dict[str, float]]:
     """Train `policy` on (prompt, completion ids[, token weights]) examples. Returns per-step metrics reduced over
-    ranks."""
+    ranks. `numbers` (the vocabulary's number tokens) is needed when cfg.number_loss > 0."""
     cfg.validate()
+    if cfg.number_loss > 0 and numbers is None:
+        raise ValueError("number_loss > 0 needs the vocabulary's number tokens (sft_train(numbers=...))")
+    weight = policy.output_embedding()
     env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
     device = policy.output_embedding().device
     if hasattr(policy, "set_gradient_checkpointing"):
@@ -108,24 +113,36 @@ def sft_train(
         rows = torch.arange(len(order), device=device)
         policy.train()
         nll_sum = torch.zeros((), dtype=torch.float64)
+        num_sum = torch.zeros((), dtype=torch.float64)
+        num_count = 0
         for sl in micro_slices(len(order), cfg.micro_batch_size):
             with autocast(device, cfg.bf16):
-                logp, _ = policy_logprobs(policy, ctx, rows[sl], ids[sl], mask[sl], 1.0, cfg.logprob_chunk)
-            nll = -masked_sum(logp, mask[sl])
-            loss = nll if weights is None else -masked_sum(logp * weights[sl], mask[sl])
+                t = int(mask[sl].any(dim=0).nonzero().max()) + 1  # columns past every row's end never run
+                sl_ids, sl_mask = ids[sl, :t], mask[sl, :t]
+                hidden = policy.completion_hidden(ctx, rows[sl], sl_ids, sl_mask)  # [b, t, H]
+                logp, _ = completion_logprobs(hidden, weight, sl_ids, sl_mask, 1.0, cfg.logprob_chunk)  # [b, t]
+                nll = -masked_sum(logp, sl_mask)
+                loss = nll if weights is None else -masked_sum(logp * weights[sl, :t], sl_mask)
+                if cfg.number_loss > 0:
+                    where, kind, col = numbers.targets(sl_ids, sl_mask)
+                    ntl = number_token_loss(hidden[where], weight, numbers, kind, col)  # [N]
+                    loss = loss + cfg.number_loss * ntl.sum()
+                    num_sum += ntl.detach().double().sum().cpu()
+                    num_count += int(where.sum())
             (loss / n_tok).backward()
             nll_sum += nll.detach().double().cpu()
         del ctx
         lr = optimizer.param_groups[0]["lr"]
         norm, skipped = guarded_update(env, params, optimizer, scheduler, cfg, not math.isfinite(nll_sum.item()))
         run.guard.record(skipped, run.step + 1)
-        r = reduce_sums(env, {"nll": nll_sum.item()})
+        r = reduce_sums(env, {"nll": nll_sum.item(), "num": num_sum.item(), "num_n": float(num_count)})
         dt = time.perf_counter() - t0
         metrics = {
             "train/loss": r["nll"] / max(n_tok, 1.0),
             "train/tokens": n_tok,
             "train/grad_norm": norm,
             "train/lr": lr,
+            **({"train/number_loss": r["num"] / max(r["num_n"], 1.0)} if cfg.number_loss > 0 else {}),
             "train/skipped": float(skipped),
             "perf/step_s": dt,
             "perf/tokens_per_s": n_tok / max(dt, 1e-9),

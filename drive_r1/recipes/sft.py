@@ -43,6 +43,7 @@ from drive_r1.recipes.common import (
 from drive_r1.recipes.vision import answer_weights, detector_tasks, vision_train
 from grpo_core.config import SFTConfig
 from grpo_core.dist import init_distributed
+from grpo_core.numbers import NumberTokens
 from grpo_core.sft import sft_train
 from vlm import encode_prompt
 
@@ -149,7 +150,8 @@ def run(recipe: SFTRecipe) -> list[dict]:
         history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance)
     else:
         examples = build_examples(recipe, samples, tok, model)
-        history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id)
+        numbers = NumberTokens.from_vocab(lambda i: tok.decode([i]), tok.vocab_size) if recipe.train.number_loss else None
+        history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id, numbers=numbers)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
