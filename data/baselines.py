@@ -65,3 +65,55 @@ def dataset_stats(samples: Sequence[PlanningSample], cues: Sequence[str], stp3_c
         "meta_action_differs_from_cv": round(changed / n, 4),
         "command_matches_stp3_rule": round(sum(s.command == c for s, c in zip(samples, stp3_commands)) / n, 4),
     }
+
+
+# Least-squares planners: what the world affords a planner that reads the history, and one that also knows the
+# reference facts (privileged: they come from the generator's fact line, which no model is given).
+FACT_KEYS = ("Light", "Pedestrian", "Lead", "Lane", "Road")  # the clauses of `data.cot.fact_line`, in its order
+COMMANDS = ("FORWARD", "LEFT", "RIGHT")
+FIT_SETS = {
+    "history, ego state and command": (),
+    "... + light, lead vehicle and road facts": ("Light", "Lead", "Road"),
+    "... + all five facts (pedestrian and lane too)": FACT_KEYS,
+}
+
+
+def reference_facts(sample: PlanningSample) -> dict[str, str] | None:
+    """{clause: value} of the fact line that opens a synthetic sample's reference short CoT ("Light: red, 25 to 50 m
+    ahead." -> {"Light": "red, 25 to 50 m ahead"}), or None when the sample has no such line (real data)."""
+    clauses = sample.cot.get("short", "").split(". ")[: len(FACT_KEYS)]
+    pairs = [c.split(": ", 1) for c in clauses]
+    if len(pairs) < len(FACT_KEYS) or any(len(p) != 2 for p in pairs) or tuple(p[0] for p in pairs) != FACT_KEYS:
+        return None
+    return {k: v.rstrip(".") for k, v in pairs}
+
+
+def _fit_features(s: PlanningSample, facts: dict[str, str], vocab: Sequence[tuple[str, str]]) -> np.ndarray:
+    # [F]: an intercept, the ego state, the history, the command; then each known fact value's indicator, alone and
+    # times the speed (a stop's distance scales with it), and the command times the speed
+    v = float(s.ego_status.get("speed", 0.0))
+    st = [1.0, v, float(s.ego_status.get("accel", 0.0)), float(s.ego_status.get("yaw_rate", 0.0))]
+    cmd = np.array([s.command == c for c in COMMANDS], float)
+    ind = np.array([facts.get(k) == val for k, val in vocab], float)
+    return np.concatenate([st, np.asarray(s.ego_history, float).ravel(), cmd, cmd * v, ind, ind * v])
+
+
+def linear_fit_plans(
+    train: Sequence[PlanningSample], val: Sequence[PlanningSample], keys: Sequence[str], ridge: float = 1e-3
+) -> dict[str, list[list[float]]] | None:
+    """{val id: 6 x [x, y]} from a ridge least-squares map fitted on `train`, reading the history, the ego state, the
+    command and the reference facts named in `keys`. None when a sample lacks the fact line (or `train` is empty)."""
+    facts = [reference_facts(s) for s in (*train, *val)]
+    if not train or any(f is None for f in facts):
+        return None
+    ft, fv = facts[: len(train)], facts[len(train):]
+    vocab = sorted({(k, f[k]) for f in ft for k in keys})
+    x = np.stack([_fit_features(s, f, vocab) for s, f in zip(train, ft)])  # [N, F]
+    y = np.stack([np.asarray(s.future, float).ravel() for s in train])  # [N, 12]
+    m = np.repeat(np.asarray([s.future_mask for s in train], float), 2, axis=1)  # [N, 12]: masked steps weigh 0
+    w = np.zeros((x.shape[1], y.shape[1]))
+    for j in range(y.shape[1]):  # one weighted ridge solve per output coordinate
+        xw = x * m[:, j : j + 1]
+        w[:, j] = np.linalg.solve(xw.T @ x + ridge * np.eye(x.shape[1]), xw.T @ y[:, j])
+    pred = np.stack([_fit_features(s, f, vocab) for s, f in zip(val, fv)]) @ w  # [M, 12]
+    return {s.id: p.reshape(N_FUTURE, 2).round(3).tolist() for s, p in zip(val, pred)}

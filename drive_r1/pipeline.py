@@ -216,7 +216,8 @@ class Pipeline:
         self._run_parallel(jobs)
         from drive_r1.results import results_table
 
-        table = results_table(self.runs, self.data_dir / "val.jsonl", self.cfg.eval_limit, self.timings)
+        table = results_table(self.runs, self.data_dir / "val.jsonl", self.cfg.eval_limit, self.timings,
+                              train=self.data_dir / "train.jsonl")
         from data.schema import atomic_write_text
 
         atomic_write_text(self.runs / "results.md", table + "\n")

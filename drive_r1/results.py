@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from data.baselines import constant_velocity
+from data.baselines import FIT_SETS, constant_velocity, linear_fit_plans
 from data.schema import read_samples
 from rewards.cli import score_predictions
 
@@ -46,7 +46,22 @@ def _row(name: str, r: dict, no_image: dict | None) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = None) -> str:
+def fit_table(train: list, samples: list) -> list[str]:
+    """The least-squares planners' lines (`data.baselines.linear_fit_plans`); none when the data has no fact line."""
+    rows = []
+    for name, keys in FIT_SETS.items():
+        plans = linear_fit_plans(train, samples, keys)
+        if plans is None:
+            return []
+        r = score_predictions(samples, plans)
+        rows.append(f"| {name} | " + " | ".join(_f(r["l2"][k]) for k in ("1s", "2s", "3s", "avg"))
+                    + f" | {_f(r['collision']['avg'])} |")
+    return ["", f"What the world affords: ridge least-squares maps fitted on the {len(train)} training scenes. The "
+                "fact rows read the generator's reference facts, which no model is given.", "",
+            "| linear planner reading | L2 1s | L2 2s | L2 3s | L2 Avg | Col Avg |", "|---|---|---|---|---|---|", *rows]
+
+
+def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = None, train: Path | None = None) -> str:
     samples = read_samples(val)
     if limit:
         samples = samples[:limit]
@@ -62,6 +77,8 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
         scores = json.loads(path.read_text())
         other = scores.get("no_image") if variant == "image" else None
         lines.append(_row(name, scores[variant], other))
+    if train is not None and train.is_file():
+        lines += fit_table(read_samples(train), samples)
     qa = runs / "eval" / "stage1_qa.json"
     if qa.is_file():
         q = json.loads(qa.read_text())
