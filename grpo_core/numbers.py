@@ -13,6 +13,10 @@ E|v - v*| is then the expected error of that coordinate part in the data's unit 
 tokenizer writes one digit per token; there every digit reads as 0-9 (or 0.d after the point), an ordinal distance
 per digit rather than metres.
 
+The planner's recipes start the loss at `<trajectory>` (`start_id`): the CoT's numbers are labels ("25 to 50 m
+ahead" is one of four brackets), and pulling their probability towards near values blurred the facts (README, "The
+number-token loss").
+
 Shapes: K = number tokens in the vocabulary, N = number targets in a batch.
 """
 
@@ -30,10 +34,11 @@ class NumberTokens:
     values: torch.Tensor  # [2, K] float64: row 0 each token read as an integer, row 1 as the digits after a point
     point_ids: torch.Tensor  # [P] long: the point tokens ("." with an optional space); a number after one is a fraction
     vocab_size: int
+    start_id: int | None = None  # when set, only the numbers after this token in their completion count
 
     @classmethod
-    def from_vocab(cls, decode: Callable[[int], str], vocab_size: int) -> NumberTokens:
-        """Scan a vocabulary through `decode(token id) -> text`."""
+    def from_vocab(cls, decode: Callable[[int], str], vocab_size: int, start_id: int | None = None) -> NumberTokens:
+        """Scan a vocabulary through `decode(token id) -> text`. `start_id`: see the field."""
         ids, ints, fracs, points = [], [], [], []
         for i in range(vocab_size):
             text = decode(i)
@@ -47,15 +52,18 @@ class NumberTokens:
         if not ids:
             raise ValueError("the vocabulary has no number tokens; a number-token loss needs some")
         return cls(torch.tensor(ids), torch.tensor([ints, fracs], dtype=torch.float64),
-                   torch.tensor(points, dtype=torch.long), vocab_size)
+                   torch.tensor(points, dtype=torch.long), vocab_size, start_id)
 
     def targets(self, ids: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The number targets of a completion batch: (where [B, T] bool, kind [N] long 0 = integer / 1 = fraction,
-        column [N] long: each target's index into `self.ids`). A completion's first token counts as an integer."""
+        column [N] long: each target's index into `self.ids`). A completion's first token counts as an integer. With
+        `start_id`, a number counts only after that token's first occurrence in its row."""
         col_of = torch.full((self.vocab_size,), -1, dtype=torch.long, device=ids.device)
         col_of[self.ids.to(ids.device)] = torch.arange(len(self.ids), device=ids.device)
         col = col_of[ids]  # [B, T]
         where = mask & (col >= 0)
+        if self.start_id is not None:
+            where &= (ids == self.start_id).cumsum(dim=1) > 0
         after_point = torch.zeros_like(mask)
         after_point[:, 1:] = torch.isin(ids[:, :-1], self.point_ids.to(ids.device))
         return where, after_point[where].long(), col[where]

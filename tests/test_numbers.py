@@ -38,6 +38,14 @@ def test_targets_mark_each_number_with_its_place():
     assert nt.ids[col].tolist() == [2, 4, 6, 7, 8, 8]
 
 
+def test_targets_can_start_at_a_token():
+    nt = NumberTokens.from_vocab(lambda i: VOCAB[i], len(VOCAB), start_id=1)
+    # "12 . 41 [( 12 . 41": only the numbers after "[(" count; a row without it has none
+    ids = torch.tensor([[2, 3, 4, 1, 2, 3, 4], [2, 3, 4, 5, 2, 3, 4]])
+    where, kind, _ = nt.targets(ids, torch.ones_like(ids, dtype=torch.bool))
+    assert where.nonzero().tolist() == [[0, 4], [0, 6]] and kind.tolist() == [0, 1]
+
+
 def test_number_token_loss_is_the_expected_distance_by_hand():
     nt = _numbers()
     weight = torch.eye(5, 5).repeat(3, 1)[: len(VOCAB)]  # [V, H]: token i's logit is hidden[i % 5]

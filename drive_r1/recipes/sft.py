@@ -46,6 +46,7 @@ from grpo_core.dist import init_distributed
 from grpo_core.numbers import NumberTokens
 from grpo_core.sft import sft_train
 from vlm import encode_prompt
+from vlm.tokenizer import TRAJ_OPEN
 
 STAGES = ("vision", "qa", "plan")
 TARGETS = ("none", "short", "long", "mix")
@@ -150,7 +151,9 @@ def run(recipe: SFTRecipe) -> list[dict]:
         history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance)
     else:
         examples = build_examples(recipe, samples, tok, model)
-        numbers = NumberTokens.from_vocab(lambda i: tok.decode([i]), tok.vocab_size) if recipe.train.number_loss else None
+        numbers = None
+        if recipe.train.number_loss:  # the waypoints only: the CoT's numbers are labels (grpo_core/numbers.py)
+            numbers = NumberTokens.from_vocab(lambda i: tok.decode([i]), tok.vocab_size, tok.token_id(TRAJ_OPEN))
         history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id, numbers=numbers)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
