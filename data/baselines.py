@@ -69,23 +69,21 @@ def dataset_stats(samples: Sequence[PlanningSample], cues: Sequence[str], stp3_c
 
 # Least-squares planners: what the world affords a planner that reads the history, and one that also knows the
 # reference facts (privileged: they come from the generator's fact line, which no model is given).
-FACT_KEYS = ("Light", "Pedestrian", "Lead", "Lane", "Road")  # the clauses of `data.cot.fact_line`, in its order
 COMMANDS = ("FORWARD", "LEFT", "RIGHT")
 FIT_SETS = {
     "history, ego state and command": (),
     "... + light, lead vehicle and road facts": ("Light", "Lead", "Road"),
-    "... + all five facts (pedestrian and lane too)": FACT_KEYS,
+    "... + all five facts (pedestrian and lane too)": ("Light", "Pedestrian", "Lead", "Lane", "Road"),
 }
 
 
 def reference_facts(sample: PlanningSample) -> dict[str, str] | None:
     """{clause: value} of the fact line that opens a synthetic sample's reference short CoT ("Light: red, 25 to 50 m
     ahead." -> {"Light": "red, 25 to 50 m ahead"}), or None when the sample has no such line (real data)."""
-    clauses = sample.cot.get("short", "").split(". ")[: len(FACT_KEYS)]
-    pairs = [c.split(": ", 1) for c in clauses]
-    if len(pairs) < len(FACT_KEYS) or any(len(p) != 2 for p in pairs) or tuple(p[0] for p in pairs) != FACT_KEYS:
-        return None
-    return {k: v.rstrip(".") for k, v in pairs}
+    from .cot import FACT_KEYS, parse_fact_line  # data.cot -> data.text -> this module
+
+    pairs = parse_fact_line(sample.cot.get("short", ""))
+    return dict(pairs) if tuple(k for k, _ in pairs) == FACT_KEYS else None
 
 
 def _fit_features(s: PlanningSample, facts: dict[str, str], vocab: Sequence[tuple[str, str]]) -> np.ndarray:

@@ -238,6 +238,22 @@ def fact_line(f: dict[str, Any]) -> str:
     return " ".join(parts)
 
 
+FACT_KEYS = ("Light", "Pedestrian", "Lead", "Lane", "Road")  # the clauses of `fact_line`, in its order
+
+
+def parse_fact_line(text: str) -> list[tuple[str, str]]:
+    """The (key, value) clauses a CoT opens with, in order, up to len(FACT_KEYS) of them; it stops at the first
+    sentence that is not "Key: value." ("Light: red, 25 to 50 m ahead. Pedestrian: none. ..." ->
+    [("Light", "red, 25 to 50 m ahead"), ("Pedestrian", "none"), ...])."""
+    out = []
+    for clause in text.removeprefix("<think>").split(". ")[: len(FACT_KEYS)]:
+        key, sep, value = clause.partition(": ")
+        if not sep or not key or " " in key:
+            break
+        out.append((key, value.rstrip(".")))
+    return out
+
+
 def long_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
     """The fact line, five labelled domain sentences in LONG_LABELS order, then the decision line."""
     know = _pick(rng, KNOWLEDGE[f["cue"]])

@@ -18,14 +18,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from data.cot import parse_decision
+from data.cot import parse_decision, parse_fact_line
 from data.schema import LATERAL, LONGITUDINAL, PlanningSample
 from data.text import DECISION_PREFIX
 
 from .metrics import gt_arrays, step_collisions
 from .parse import Parsed, parse_output, points_array
 
-COMPONENTS = ("trajectory", "format", "repetition", "meta_action", "collision", "cue")
+COMPONENTS = ("trajectory", "format", "repetition", "meta_action", "collision", "cue", "facts")
 REPETITION_NGRAM = 4  # words; 4-grams ignore the short stock phrases any fluent text repeats
 REPETITION_MIN_WORDS = 3  # shorter sentences ("Go.") are not counted as steps
 DISTANCES = ("stacked", "mean")
@@ -180,6 +180,20 @@ def cue_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample]
     return out
 
 
+def facts_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample]) -> np.ndarray:
+    """[B] in [0, 1]: the share of the reference fact line's clauses ("Light: red, 25 to 50 m ahead.", ...) that
+    the reasoning opens with, each in its place (`data.cot.parse_fact_line`); 0 without reasoning or without a
+    reference fact line. A clause inserted or dropped shifts the ones after it, so the term also holds the line's
+    form, which no other reward reads (README, "A facts term in the GRPO reward")."""
+    out = np.zeros(len(samples))
+    for i, (p, s) in enumerate(zip(_as_parsed(parsed), samples)):
+        ref = parse_fact_line(s.cot.get("short", ""))
+        if ref and p.think:
+            got = parse_fact_line(p.think)
+            out[i] = sum(a == b for a, b in zip(got, ref)) / len(ref)
+    return out
+
+
 @dataclass
 class RewardConfig:
     """Which components enter the GRPO reward and with what weight. Defaults: the paper's T+F+R+M, weight 1, and the
@@ -191,12 +205,14 @@ class RewardConfig:
     meta_action: bool = True  # M: 0.5 lateral + 0.5 longitudinal
     collision: bool = False  # C (not the paper's): -1 when the plan hits an agent the GT does not
     cue: bool = False  # (not the paper's): 0.5 right cue family + 0.5 right facts in the decision sentence
+    facts: bool = False  # (not the paper's): share of the reference fact line's clauses stated, each in its place
     w_trajectory: float = 1.0  # weight of T in the total
     w_format: float = 1.0  # weight of F in the total
     w_repetition: float = 1.0  # weight of R in the total
     w_meta_action: float = 1.0  # weight of M in the total
     w_collision: float = 1.0  # weight of C in the total
     w_cue: float = 1.0  # weight of the cue term in the total
+    w_facts: float = 1.0  # weight of the facts term in the total
     distance: str = "stacked"  # 'stacked' (paper) | 'mean' (per-waypoint mean)
     require_think: bool = True  # False for no-CoT models: format wants the trajectory alone
     repetition_ngram: int = REPETITION_NGRAM  # n of the repeated-n-gram term
@@ -232,7 +248,7 @@ def compute_rewards(
     texts: Sequence[str | Parsed], samples: Sequence[PlanningSample], cfg: RewardConfig | None = None
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """-> (total [B], {component: [B]}). The paper's four are always computed (for logging; disabled ones weigh 0);
-    the collision and cue terms only when enabled (the collision test runs again; the cue needs a reference CoT)."""
+    the collision, cue and facts terms only when enabled (the collision test runs again; the cue needs a reference CoT)."""
     cfg = cfg or RewardConfig()
     if len(texts) != len(samples):
         raise ValueError(f"compute_rewards: {len(texts)} completions but {len(samples)} samples")
@@ -247,6 +263,8 @@ def compute_rewards(
         comps["collision"] = collision_penalty(parsed, samples)
     if cfg.cue:
         comps["cue"] = cue_reward(parsed, samples)
+    if cfg.facts:
+        comps["facts"] = facts_reward(parsed, samples)
     total = np.zeros(len(samples))
     for c, w in cfg.weights().items():
         if w:

@@ -6,8 +6,8 @@ import copy
 import numpy as np
 import pytest
 
-from data.baselines import FACT_KEYS, l2_stp3, linear_fit_plans, reference_facts
-from data.cot import fact_line
+from data.baselines import FIT_SETS, l2_stp3, linear_fit_plans, reference_facts
+from data.cot import FACT_KEYS, fact_line
 from data.world import synth_sample
 
 
@@ -20,7 +20,7 @@ def test_reference_facts_read_back_the_fact_line(world):
     for w in world[:50]:
         facts = reference_facts(w.sample)
         assert " ".join(f"{k}: {v}." for k, v in facts.items()) == fact_line(w.facts)
-    assert tuple(reference_facts(world[0].sample)) == FACT_KEYS
+    assert tuple(reference_facts(world[0].sample)) == FACT_KEYS == list(FIT_SETS.values())[-1]
     bare = copy.deepcopy(world[0].sample)
     bare.cot = {}
     assert reference_facts(bare) is None

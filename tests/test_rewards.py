@@ -15,6 +15,7 @@ from rewards.rewards import (
     collision_penalty,
     compute_rewards,
     cue_reward,
+    facts_reward,
     format_reward,
     meta_action_reward,
     parse_meta_action,
@@ -204,3 +205,23 @@ def test_cue_reward_by_hand():
     total, comps = compute_rewards([traj_text(GT, cases[1][1])], [red], RewardConfig(cue=True, w_cue=2.0))
     assert comps["cue"][0] == 0.5 and total[0] == pytest.approx(sum(comps[c][0] for c in comps if c != "cue") + 1.0)
     assert "cue" not in compute_rewards([traj_text(GT)], [red])[1]  # off by default, not even computed
+
+
+def test_facts_reward_by_hand():
+    ref = "Light: red, 25 to 50 m ahead. Pedestrian: none. Lead: none. Lane: clear. Road: straight. The light is red."
+    s = sample("s0", cot={"short": ref})
+    cases = [
+        ("Light: red, 25 to 50 m ahead. Pedestrian: none. Lead: none. Lane: clear. Road: straight. Go.", 1.0),
+        ("Light: red, more than 50 m ahead. Pedestrian: none. Lead: none. Lane: clear. Road: straight.", 0.8),
+        ("Light: red, 25 to 50 m ahead. Pedestrian: none. Lead: none. Lane: straight. Lane: clear.", 0.6),  # inserted
+        ("Light: red, 25 to 50 m ahead. The light is red, so I stop.", 0.2),  # the line stops after one clause
+        ("The light is red, so I stop.", 0.0),
+        (None, 0.0),
+    ]
+    got = facts_reward([traj_text(GT, think) for think, _ in cases], [s] * len(cases))
+    assert got.tolist() == pytest.approx([want for _, want in cases])
+    assert facts_reward([traj_text(GT, cases[0][0])], [sample("s1")]).tolist() == [0.0]  # no reference line
+    total, comps = compute_rewards([traj_text(GT, cases[1][0])], [s], RewardConfig(facts=True, w_facts=2.0))
+    assert comps["facts"][0] == pytest.approx(0.8)
+    assert total[0] == pytest.approx(sum(comps[c][0] for c in comps if c != "facts") + 1.6)
+    assert "facts" not in compute_rewards([traj_text(GT)], [s])[1]  # off by default, not even computed
