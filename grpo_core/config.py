@@ -95,7 +95,7 @@ class GRPOConfig(TrainConfig):
 class SFTConfig(TrainConfig):
     batch_size: int = 16  # global (prompt, completion) examples per optimizer step, all ranks together
     lr: float = 1e-5
-    number_loss: float = 0.0  # weight of E_p|v - v*| per number target (grpo_core/numbers.py; drive-r1: waypoints); 0 = off
+    number_loss: float = 0.0  # weight of E_p|v - v*| per number (grpo_core/numbers.py; drive-r1: waypoints); 0 = off
 
     def validate(self) -> None:
         super().validate()

@@ -14,8 +14,9 @@ tokenizer writes one digit per token; there every digit reads as 0-9 (or 0.d aft
 per digit rather than metres.
 
 The planner's recipes start the loss at `<trajectory>` (`start_id`): the CoT's numbers are labels ("25 to 50 m
-ahead" is one of four brackets), and pulling their probability towards near values blurred the facts (README, "The
-number-token loss").
+ahead" is one of four brackets), not quantities. Measured on the built-in world, the loss helped the no-CoT rows
+and hurt the CoT rows, from `<trajectory>` on as much as on every number (README, "What the world affords, and a
+number-token loss"); every preset leaves it off.
 
 Shapes: K = number tokens in the vocabulary, N = number targets in a batch.
 """
@@ -76,7 +77,8 @@ def number_token_loss(
     kind: torch.Tensor,  # [N] long: 0 integer, 1 fraction
     column: torch.Tensor,  # [N] long: the target token's index into numbers.ids
 ) -> torch.Tensor:
-    """[N] (fp32, or fp64 for fp64 inputs): E_p |v - v*| under p = softmax of the logits restricted to the number tokens (temperature 1)."""
+    """[N] (fp32, or fp64 for fp64 inputs): E_p |v - v*| under p = the softmax of the logits restricted to the
+    number tokens (temperature 1)."""
     z = hidden @ weight[numbers.ids.to(weight.device)].to(hidden.dtype).t()  # [N, K]
     z = z.to(torch.promote_types(z.dtype, torch.float32))  # bf16 logits are softmaxed in fp32 (fp64 stays fp64)
     p = torch.softmax(z, dim=-1)  # [N, K]

@@ -89,7 +89,7 @@ def sft_train(
         raise ValueError("number_loss > 0 needs the vocabulary's number tokens (sft_train(numbers=...))")
     weight = policy.output_embedding()
     env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
-    device = policy.output_embedding().device
+    device = weight.device
     if hasattr(policy, "set_gradient_checkpointing"):
         policy.set_gradient_checkpointing(cfg.gradient_checkpointing)
     elif cfg.gradient_checkpointing:

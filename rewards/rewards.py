@@ -248,7 +248,8 @@ def compute_rewards(
     texts: Sequence[str | Parsed], samples: Sequence[PlanningSample], cfg: RewardConfig | None = None
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """-> (total [B], {component: [B]}). The paper's four are always computed (for logging; disabled ones weigh 0);
-    the collision, cue and facts terms only when enabled (the collision test runs again; the cue needs a reference CoT)."""
+    the collision, cue and facts terms only when enabled (the collision test runs again; the cue and facts terms
+    need a reference CoT)."""
     cfg = cfg or RewardConfig()
     if len(texts) != len(samples):
         raise ValueError(f"compute_rewards: {len(texts)} completions but {len(samples)} samples")
