@@ -18,14 +18,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from data.cot import parse_decision, parse_fact_line
+from data.cot import LONG_LABELS, parse_decision, parse_fact_line
 from data.schema import LATERAL, LONGITUDINAL, PlanningSample
 from data.text import DECISION_PREFIX
 
 from .metrics import gt_arrays, step_collisions
 from .parse import Parsed, parse_output, points_array
 
-COMPONENTS = ("trajectory", "format", "repetition", "meta_action", "collision", "cue", "facts")
+COMPONENTS = ("trajectory", "format", "repetition", "meta_action", "collision", "cue", "facts", "mode")
 REPETITION_NGRAM = 4  # words; 4-grams ignore the short stock phrases any fluent text repeats
 REPETITION_MIN_WORDS = 3  # shorter sentences ("Go.") are not counted as steps
 DISTANCES = ("stacked", "mean")
@@ -194,6 +194,27 @@ def facts_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSampl
     return out
 
 
+def cot_mode_of(think: str | None) -> str | None:
+    """"long" when the reasoning walks the long CoT's domains (it names the first, "Traffic knowledge:"), "short"
+    for any other reasoning, None without reasoning."""
+    if think is None:
+        return None
+    return "long" if LONG_LABELS[0] in think else "short"
+
+
+def mode_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample]) -> np.ndarray:
+    """[B] in {0, 1}: 1 when the reasoning's mode (`cot_mode_of`) is the one the fast-and-slow split gave the
+    sample (`cot_mode`, from the no-CoT model's error), 0 otherwise and for samples without one. Sampled long CoTs
+    score lower than short ones on every other reward, even in the scenes the split calls hard, so GRPO turns the
+    fast-and-slow model into a short-CoT one; this term keeps the split (README, "GRPO and the fast-and-slow
+    split")."""
+    out = np.zeros(len(samples))
+    for i, (p, s) in enumerate(zip(_as_parsed(parsed), samples)):
+        if s.cot_mode is not None and cot_mode_of(p.think) == s.cot_mode:
+            out[i] = 1.0
+    return out
+
+
 @dataclass
 class RewardConfig:
     """Which components enter the GRPO reward and with what weight. Defaults: the paper's T+F+R+M, weight 1, and the
@@ -206,6 +227,7 @@ class RewardConfig:
     collision: bool = False  # C (not the paper's): -1 when the plan hits an agent the GT does not
     cue: bool = False  # (not the paper's): 0.5 right cue family + 0.5 right facts in the decision sentence
     facts: bool = False  # (not the paper's): share of the reference fact line's clauses stated, each in its place
+    mode: bool = False  # (not the paper's): 1 when the CoT's mode (long / short) is the sample's fast-and-slow one
     w_trajectory: float = 1.0  # weight of T in the total
     w_format: float = 1.0  # weight of F in the total
     w_repetition: float = 1.0  # weight of R in the total
@@ -213,6 +235,7 @@ class RewardConfig:
     w_collision: float = 1.0  # weight of C in the total
     w_cue: float = 1.0  # weight of the cue term in the total
     w_facts: float = 1.0  # weight of the facts term in the total
+    w_mode: float = 1.0  # weight of the mode term in the total
     distance: str = "stacked"  # 'stacked' (paper) | 'mean' (per-waypoint mean)
     require_think: bool = True  # False for no-CoT models: format wants the trajectory alone
     repetition_ngram: int = REPETITION_NGRAM  # n of the repeated-n-gram term
@@ -248,8 +271,8 @@ def compute_rewards(
     texts: Sequence[str | Parsed], samples: Sequence[PlanningSample], cfg: RewardConfig | None = None
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """-> (total [B], {component: [B]}). The paper's four are always computed (for logging; disabled ones weigh 0);
-    the collision, cue and facts terms only when enabled (the collision test runs again; the cue and facts terms
-    need a reference CoT)."""
+    the collision, cue, facts and mode terms only when enabled (the collision test runs again; the cue and facts
+    terms need a reference CoT, the mode term the fast-and-slow split)."""
     cfg = cfg or RewardConfig()
     if len(texts) != len(samples):
         raise ValueError(f"compute_rewards: {len(texts)} completions but {len(samples)} samples")
@@ -266,6 +289,8 @@ def compute_rewards(
         comps["cue"] = cue_reward(parsed, samples)
     if cfg.facts:
         comps["facts"] = facts_reward(parsed, samples)
+    if cfg.mode:
+        comps["mode"] = mode_reward(parsed, samples)
     total = np.zeros(len(samples))
     for c, w in cfg.weights().items():
         if w:

@@ -18,6 +18,7 @@ from rewards.rewards import (
     facts_reward,
     format_reward,
     meta_action_reward,
+    mode_reward,
     parse_meta_action,
     repetition_penalty,
     repetition_score,
@@ -225,3 +226,17 @@ def test_facts_reward_by_hand():
     assert comps["facts"][0] == pytest.approx(0.8)
     assert total[0] == pytest.approx(sum(comps[c][0] for c in comps if c != "facts") + 1.6)
     assert "facts" not in compute_rewards([traj_text(GT)], [s])[1]  # off by default, not even computed
+
+
+def test_mode_reward_by_hand():
+    long_think = "Light: none. Traffic knowledge: Keep right. Ego decision: Nothing blocks my lane, so I go."
+    short_think = "Light: none. Nothing blocks my lane, so I keep speed."
+    hard, easy, unsplit = sample("h"), sample("e"), sample("u")
+    hard.cot_mode, easy.cot_mode = "long", "short"
+    texts = [traj_text(GT, long_think), traj_text(GT, short_think), traj_text(GT, None)]
+    assert mode_reward(texts, [hard] * 3).tolist() == [1.0, 0.0, 0.0]  # no reasoning has no mode
+    assert mode_reward(texts, [easy] * 3).tolist() == [0.0, 1.0, 0.0]
+    assert mode_reward(texts, [unsplit] * 3).tolist() == [0.0, 0.0, 0.0]  # a sample the split did not see
+    total, comps = compute_rewards(texts[:1], [hard], RewardConfig(mode=True, w_mode=0.5))
+    assert comps["mode"][0] == 1.0 and total[0] == pytest.approx(sum(comps[c][0] for c in comps if c != "mode") + 0.5)
+    assert "mode" not in compute_rewards(texts[:1], [hard])[1]  # off by default, not even computed
