@@ -85,7 +85,13 @@ def init_distributed(device: str = "auto", timeout_s: float = 600.0) -> DistEnv:
     if world > 1:
         backend = BACKENDS[dev.type]
         kwargs = {"device_id": dev} if dev.type == "cuda" else {}
-        dist.init_process_group(backend, timeout=datetime.timedelta(seconds=timeout_s), **kwargs)
+        try:
+            dist.init_process_group(backend, timeout=datetime.timedelta(seconds=timeout_s), **kwargs)
+        except (RuntimeError, dist.DistError) as e:  # a rank that died while the group was being connected
+            msg = (f"rank {rank}/{world}: setting up the {backend} process group failed; another rank has probably "
+                   f"died: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+            print(msg, file=sys.stderr, flush=True)
+            raise RuntimeError(msg) from e
     _ENV = DistEnv(rank, world, local_rank, dev, backend, timeout_s)
     return _ENV
 

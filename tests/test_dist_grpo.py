@@ -55,6 +55,10 @@ def _worker(mode: str, out: str) -> None:
 
     env = init_distributed("cpu", timeout_s=float(os.environ.get("TEST_PG_TIMEOUT", "60")))
     if mode in ("dead", "stuck"):
+        # Both ranks first finish one collective, so the group is connected before rank 1 goes: a rank that dies
+        # while gloo is still connecting fails rank 0 in init_distributed instead (a clear message too, but not
+        # the one this test is about; it happened on a loaded machine).
+        all_reduce_sum(env, torch.ones(1), name="hello")
         if env.rank == 1:
             if mode == "stuck":
                 time.sleep(60)  # alive but never joins: only the process-group timeout can end the wait
@@ -138,6 +142,25 @@ def test_dead_or_stuck_rank_fails_the_other_fast_with_a_clear_message(tmp_path, 
     assert proc.returncode != 0
     assert "rank 0/2: collective 'probe' failed; another rank has probably died" in proc.stderr, proc.stderr[-2000:]
     assert elapsed < 45
+
+
+def test_a_rank_lost_while_the_group_connects_gives_one_clear_line(monkeypatch, capsys):
+    import grpo_core.dist as D
+
+    def lost(*a, **k):
+        raise RuntimeError("Gloo connectFullMesh failed with [...] Connection reset by peer\nmore detail")
+
+    monkeypatch.setattr(D, "_ENV", None)
+    monkeypatch.setattr(D.dist, "init_process_group", lost)
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(RuntimeError) as e:
+        D.init_distributed("cpu", timeout_s=5)
+    want = ("rank 0/2: setting up the gloo process group failed; another rank has probably died: Gloo connectFullMesh "
+            "failed with [...] Connection reset by peer")
+    assert str(e.value) == want
+    assert capsys.readouterr().err.strip() == want
+    assert D._ENV is None  # a failed set-up is not cached
 
 
 if __name__ == "__main__":
