@@ -254,6 +254,14 @@ def parse_fact_line(text: str) -> list[tuple[str, str]]:
     return out
 
 
+def cot_mode_of(think: str | None) -> str | None:
+    """"long" when the reasoning walks the long CoT's domains (it names the first, "Traffic knowledge:"), "short"
+    for any other reasoning, None without reasoning."""
+    if think is None:
+        return None
+    return "long" if LONG_LABELS[0] in think else "short"
+
+
 def long_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
     """The fact line, five labelled domain sentences in LONG_LABELS order, then the decision line."""
     know = _pick(rng, KNOWLEDGE[f["cue"]])

@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from data.cot import LONG_LABELS, parse_decision, parse_fact_line
+from data.cot import cot_mode_of, parse_decision, parse_fact_line
 from data.schema import LATERAL, LONGITUDINAL, PlanningSample
 from data.text import DECISION_PREFIX
 
@@ -192,14 +192,6 @@ def facts_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSampl
             got = parse_fact_line(p.think)
             out[i] = sum(a == b for a, b in zip(got, ref)) / len(ref)
     return out
-
-
-def cot_mode_of(think: str | None) -> str | None:
-    """"long" when the reasoning walks the long CoT's domains (it names the first, "Traffic knowledge:"), "short"
-    for any other reasoning, None without reasoning."""
-    if think is None:
-        return None
-    return "long" if LONG_LABELS[0] in think else "short"
 
 
 def mode_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample]) -> np.ndarray:
