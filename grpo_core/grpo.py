@@ -106,6 +106,9 @@ def _step_metrics(r: dict[str, float], cfg: GRPOConfig, reward_names: list[str])
     for name in ["total", *reward_names]:
         m[f"reward/{name}_mean"], m[f"reward/{name}_std"] = mean_std(r, f"reward/{name}")
     m["reward/zero_std_frac"] = ratio(r, "groups/zero_std", "groups/n")
+    if "rows/alone" in r:  # the reward function gave strata
+        m["reward/strata_mixed_frac"] = ratio(r, "groups/mixed", "groups/n")
+        m["reward/strata_alone_frac"] = ratio(r, "rows/alone", "completion/length.n")
     m["completion/length_mean"], _ = mean_std(r, "completion/length")
     m["completion/truncated_frac"] = ratio(r, "completion/truncated", "completion/length.n")
     m["train/loss"] = r.get("train/loss", 0.0) / cfg.mu
@@ -139,7 +142,9 @@ def grpo_train(
     """Train `policy` (a grpo_core.policy.Policy nn.Module, already on its device) with GRPO.
 
     prompts: opaque objects handed to `policy.prepare`; reward_fn(prompts, completions, group_size) ->
-    (total [B], {component: [B]}). ref_policy: the frozen reference (default: a deep copy of the policy at start).
+    (total [B], {component: [B]}), or (total, components, strata [B] int) to compare each rollout only with its
+    group's rollouts of the same stratum (`losses.group_advantages`). ref_policy: the frozen reference (default: a
+    deep copy of the policy at start).
     grammar: a token automaton (`SamplingParams.grammar`): rollouts are drawn under it, and the policy, old and
     reference log-probs, the ratio and the KL are all those of the masked policies. None: the plain policy.
     Returns the per-step metrics (reduced over ranks; identical on every rank).

@@ -23,6 +23,7 @@ def group_advantages(
     scale: str = "group",
     eps: float = 1e-4,
     batch_std: float | None = None,
+    strata: torch.Tensor | None = None,  # [B] int, optional
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Group-relative advantages A = (r - mean_G) / (std_G + eps) and the zero-variance flag of each group.
 
@@ -31,6 +32,10 @@ def group_advantages(
     - `scale`: "group" divides by each group's std, "batch" by one std over the batch (`batch_std` when the batch
       spans ranks, else this batch's), "none" keeps only the mean baseline (A = r - mean_G, as nanochat).
     - A group whose rewards are all exactly equal gets A = 0 (not round-off noise); it carries no signal.
+    - `strata`: a row is compared only with the rows of its group in the same stratum. The baseline is that
+      stratum's mean (the scale stays the whole group's std), and a row alone in its stratum gets A = 0. The
+      advantages of each stratum then sum to zero, so to first order the update does not move probability between
+      strata: it learns within each one. drive-r1 passes the CoT mode (long or short) here.
 
     Returns (advantages [B] float32, zero_std [B // group_size] bool).
     """
@@ -41,8 +46,18 @@ def group_advantages(
     if rewards.ndim != 1 or rewards.numel() % group_size:
         raise ValueError(f"rewards must be [P * {group_size}], got shape {tuple(rewards.shape)}")
     r = rewards.float().view(-1, group_size)  # [P, G]
-    mean = r.mean(dim=1, keepdim=True)  # [P, 1]
     zero_std = r.amax(dim=1) == r.amin(dim=1)  # [P]
+    alone = torch.zeros_like(r, dtype=torch.bool)  # [P, G]
+    if strata is None:
+        mean = r.mean(dim=1, keepdim=True)  # [P, 1]
+    else:
+        if strata.shape != rewards.shape:
+            raise ValueError(f"strata must be [{rewards.numel()}] like rewards, got shape {tuple(strata.shape)}")
+        s = strata.to(r.device).view(-1, group_size)  # [P, G]
+        same = (s[:, :, None] == s[:, None, :]).float()  # [P, G, G]: row i and row j share a stratum
+        n_same = same.sum(dim=2)  # [P, G], >= 1 (a row shares with itself)
+        mean = (same @ r[:, :, None]).squeeze(2) / n_same  # [P, G]: each row's stratum mean
+        alone = n_same == 1
     centred = r - mean  # [P, G]
     if scale == "group":
         adv = centred / (r.std(dim=1, keepdim=True) + eps)
@@ -51,7 +66,7 @@ def group_advantages(
         adv = centred / (std + eps)
     else:
         adv = centred
-    adv = torch.where(zero_std[:, None], torch.zeros_like(adv), adv)
+    adv = torch.where(zero_std[:, None] | alone, torch.zeros_like(adv), adv)
     return adv.reshape(-1), zero_std
 
 

@@ -19,7 +19,9 @@ from grpo_core.losses import group_advantages
 from grpo_core.metrics import Sums
 from grpo_core.policy import Completions, SamplingParams
 
-RewardFn = Callable[[list, Completions, int], tuple[Any, dict[str, Any]]]
+# reward_fn(prompts, completions, G) -> (total [B], {component: [B]}) or (total, components, strata [B] int): with
+# strata, each rollout is compared only with its group's rollouts of the same stratum (losses.group_advantages).
+RewardFn = Callable[[list, Completions, int], tuple[Any, ...]]
 
 
 @dataclass
@@ -104,7 +106,13 @@ def rollout(
     n = len(prompts) * g
     if comp.ids.shape[0] != n:
         raise ValueError(f"policy.generate returned {comp.ids.shape[0]} rows for {len(prompts)} prompts x G={g}")
-    total, components = reward_fn(list(prompts), comp, g)
+    out = reward_fn(list(prompts), comp, g)
+    if not isinstance(out, tuple) or len(out) not in (2, 3):
+        raise ValueError("reward_fn must return (total, components) or (total, components, strata)")
+    total, components = out[0], out[1]
+    strata = None if len(out) == 2 or out[2] is None else torch.as_tensor(np.asarray(out[2]), dtype=torch.long)
+    if strata is not None and strata.shape != (n,):
+        raise ValueError(f"reward_fn returned strata of shape {tuple(strata.shape)}; expected [{n}]")
     rewards = _as_rewards(total, n, "total")
     sums.add_values("reward/total", rewards)
     for name in sorted(components):
@@ -115,8 +123,12 @@ def rollout(
         r = reduce_sums(env, {"n": n, "s": rewards.sum().item(), "sq": (rewards * rewards).sum().item()})
         mean = r["s"] / r["n"]
         batch_std = max((r["sq"] - r["n"] * mean * mean) / max(r["n"] - 1, 1), 0.0) ** 0.5
-    adv, zero_std = group_advantages(rewards, g, cfg.scale_rewards, cfg.adv_eps, batch_std)
+    adv, zero_std = group_advantages(rewards, g, cfg.scale_rewards, cfg.adv_eps, batch_std, strata)
     sums.add("groups/zero_std", zero_std.sum().item())
+    if strata is not None:  # rows alone in their stratum (advantage 0), and groups that hold more than one stratum
+        s = strata.view(-1, g)
+        sums.add("rows/alone", ((s[:, :, None] == s[:, None, :]).sum(2) == 1).sum().item())
+        sums.add("groups/mixed", (s.amax(1) != s.amin(1)).sum().item())
     sums.add("groups/n", zero_std.numel())
     sums.add_values("completion/length", comp.lengths.float())
     sums.add("completion/truncated", (~comp.finished).sum().item())

@@ -103,3 +103,42 @@ def test_rank_seeds_differ_and_shards_hold_whole_prompts():
     assert [shard_range(8, DistEnv(rank=r, world_size=4)) for r in range(4)] == [(0, 2), (2, 4), (4, 6), (6, 8)]
     with pytest.raises(ValueError, match="divisible by the world size"):
         shard_range(6, DistEnv(rank=0, world_size=4))
+
+
+def _two_modes(strata: bool):
+    """Reward 2 for a first token below 16 (the 'mode', a choice between strata) plus the even share of the rest
+    (a choice within either mode). With strata the between-mode bonus is invisible to the advantages."""
+    def fn(prompts, comp, g):
+        m = comp.mask.float()[:, 1:]
+        low = comp.ids[:, 0] < 16
+        even = ((comp.ids[:, 1:] % 2 == 0).float() * m).sum(1) / m.sum(1).clamp(min=1)
+        r = 2.0 * low.float() + even
+        return (r, {"low": low.float(), "even": even}) + ((low.long(),) if strata else ())
+    return fn
+
+
+def test_strata_keep_grpo_from_trading_between_them_but_not_from_learning_within():
+    def final(strata):
+        lows, evens = [], []
+        for seed in range(3):
+            torch.manual_seed(seed)
+            h = grpo_train(ToyPolicy(), PROMPTS, _two_modes(strata), _cfg(steps=12, lr=2e-2, beta=0.0, mu=2),
+                           env=DistEnv())
+            lows.append(sum(m["reward/low_mean"] for m in h[-3:]) / 3)
+            evens.append(sum(m["reward/even_mean"] for m in h[-3:]) / 3)
+            assert ("reward/strata_mixed_frac" in h[-1]) == strata
+        return sum(lows) / 3, sum(evens) / 3
+
+    plain_low, plain_even = final(False)
+    strat_low, strat_even = final(True)
+    assert plain_low > 0.8  # plain GRPO moves to the rewarded mode
+    assert strat_low < plain_low - 0.3  # with strata it does not
+    assert plain_even > 0.85 and strat_even > 0.85  # both still learn the choice inside a mode
+
+
+def test_reward_fn_with_strata_of_the_wrong_shape_is_a_clear_error():
+    def bad(prompts, comp, g):
+        r = torch.zeros(comp.ids.shape[0])
+        return r, {}, torch.zeros(3, dtype=torch.long)
+    with pytest.raises(ValueError, match="strata of shape"):
+        grpo_train(ToyPolicy(), PROMPTS, bad, _cfg(steps=1), env=DistEnv())

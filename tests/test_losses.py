@@ -50,6 +50,33 @@ def test_group_advantages_std_floor_bounds_near_constant_group():
     assert adv.abs().max() <= 1e-6 / 1e-4  # |A| <= |r - mean| / eps
 
 
+def test_group_advantages_strata_hand_values():
+    # one group of 6: strata [a, a, b, b, b, c]. Baselines: a 1.5, b 6, c its own value (alone -> exactly 0).
+    # The scale stays the whole group's Bessel std.
+    r = torch.tensor([1.0, 2.0, 4.0, 6.0, 8.0, 3.0])
+    strata = torch.tensor([0, 0, 1, 1, 1, 7])
+    adv, zero = group_advantages(r, 6, eps=1e-4, strata=strata)
+    m = sum(r.tolist()) / 6
+    d = math.sqrt(sum((x - m) ** 2 for x in r.tolist()) / 5) + 1e-4
+    assert adv.tolist() == pytest.approx([-0.5 / d, 0.5 / d, -2 / d, 0.0, 2 / d, 0.0], abs=1e-6)
+    assert adv[5] == 0.0 and not zero.any()
+    # each stratum's advantages sum to zero: no first-order push between strata
+    for k in (0, 1):
+        assert float(adv[strata == k].sum()) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_group_advantages_strata_one_stratum_is_plain_grpo_and_groups_are_separate():
+    r = torch.tensor([1.0, 2.0, 3.0, 4.0, 0.0, 5.0, 1.0, 2.0])
+    plain, _ = group_advantages(r, 4)
+    same, _ = group_advantages(r, 4, strata=torch.full((8,), 3))
+    assert same.tolist() == pytest.approx(plain.tolist(), abs=1e-6)
+    # stratum ids are compared within a group only: group 2 reusing group 1's ids changes nothing across groups
+    split, _ = group_advantages(r, 4, strata=torch.tensor([0, 0, 1, 1, 0, 0, 1, 1]), scale="none")
+    assert split.tolist() == pytest.approx([-0.5, 0.5, -0.5, 0.5, -2.5, 2.5, -0.5, 0.5])
+    with pytest.raises(ValueError, match="strata must be"):
+        group_advantages(r, 4, strata=torch.zeros(4, dtype=torch.long))
+
+
 def test_group_advantages_rejects_bad_shapes():
     with pytest.raises(ValueError, match="group_size"):
         group_advantages(torch.ones(4), 1)

@@ -140,7 +140,8 @@ def test_dataset_with_a_bad_line(world, tmp_path):
 def _grpo(world, out, nproc):
     args = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={out}",
             "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
-            "--set", "train.steps=2", "--set", "train.progress=false", "--set", "train.max_new_tokens=12"]
+            "--set", "train.steps=2", "--set", "train.progress=false", "--set", "train.max_new_tokens=12",
+            "--set", "stratify_cot_mode=true"]
     if nproc == 1:
         cmd = [sys.executable, "-m", "drive_r1.cli", *args]
     else:
@@ -156,6 +157,7 @@ def test_grpo_under_torchrun_same_metrics_structure(world, tmp_path):
     double = _grpo(world, tmp_path / "two", 2)
     assert len(single) == len(double) == 2
     assert [sorted(r) for r in single] == [sorted(r) for r in double]
+    assert all("reward/strata_mixed_frac" in r for r in single + double)  # stratify_cot_mode reached the engine
     # Both runs saw the same global batch (prompts_per_step rows split over the ranks).
     assert [r["train/seqs"] for r in single] == [r["train/seqs"] for r in double]
     assert (tmp_path / "two" / "model" / "model.safetensors").is_file()
@@ -209,3 +211,13 @@ def test_eval_given_cot_on_a_no_cot_model_is_a_one_line_error(world, tmp_path):
     (run / "config.toml").write_text('target = "none"\n')
     one_line_error(cli("eval", "--model", str(run / "model"), "--data", str(world / "val.jsonl"), "--given-cot",
                        "short"), "given_cot")
+
+
+def test_cot_mode_strata_reads_the_mode_of_each_completion():
+    from data.cot import LONG_LABELS
+    from drive_r1.recipes.grpo import cot_mode_strata
+
+    short = "<think>Light: none. Nothing blocks my lane, so I keep speed.</think>\n<trajectory>[(1.00, 0.00)]"
+    long = f"<think>Light: none. {LONG_LABELS[0]} Nothing to obey. Meta-action: straight, keep speed.</think>"
+    no_think = "<trajectory>[(1.00, 0.00)]</trajectory>"
+    assert cot_mode_strata([short, long, no_think, long]).tolist() == [0, 1, 0, 1]

@@ -15,6 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
+from data.cot import cot_mode_of
 from data.schema import read_samples
 from drive_r1.config import ConfigError, to_toml
 from drive_r1.recipes.common import (
@@ -37,6 +38,7 @@ from grpo_core.dist import init_distributed
 from grpo_core.grpo import grpo_train
 from grpo_core.policy import Completions
 from rewards import RewardConfig, compute_rewards
+from rewards.parse import parse_output
 from vlm import Tokenizer
 
 
@@ -47,7 +49,11 @@ class GRPORecipe:
     # Draw rollouts with the <trajectory> block under its grammar (vlm.grammar) and train the masked policy: every
     # log-prob, ratio and KL is that of the grammar-masked distribution. Not the paper's; evaluate such a model with
     # `drive-r1 eval --constrain-trajectory`, the policy it was trained as.
-    constrain_trajectory: bool = False  # sample and train the grammar-masked policy (see above)
+    constrain_trajectory: bool = False  # sample and train the grammar-masked policy (not the paper's)
+    # Compare each rollout only with its group's rollouts of the same CoT mode (long: it names "Traffic knowledge:";
+    # grpo_core.losses.group_advantages' strata). Not the paper's. Sampled long CoTs score below short ones, so plain
+    # GRPO turns a fast-and-slow model short on the hard scenes, where it plans worse after a short CoT (README).
+    stratify_cot_mode: bool = False  # advantages within each group's long / short CoT rollouts (not the paper's)
     model: ModelSection = field(default_factory=ModelSection)  # model.init: the stage-2 SFT checkpoint
     data: DataSection = field(default_factory=DataSection)  # data.train: the prompts (planning samples)
     rewards: RewardConfig = field(default_factory=RewardConfig)  # T / F / R / M (+ optional C) switches and weights
@@ -62,11 +68,18 @@ def decode_completions(tok: Tokenizer, c: Completions) -> list[str]:
     return tok.decode_batch([row[:n] for row, n in zip(ids, lengths)], skip_special_tokens=False)
 
 
-def make_reward_fn(tok: Tokenizer, cfg: RewardConfig):
+def cot_mode_strata(texts: Sequence[str]) -> np.ndarray:
+    """[B] int: 1 where the completion's reasoning is a long CoT, 0 for a short one or none."""
+    return np.array([cot_mode_of(parse_output(t).think) == "long" for t in texts], dtype=np.int64)
+
+
+def make_reward_fn(tok: Tokenizer, cfg: RewardConfig, stratify_cot_mode: bool = False):
     def reward_fn(prompts: Sequence[DrivePrompt], completions: Completions, group_size: int):
         texts = decode_completions(tok, completions)
         samples = [p.sample for p in prompts for _ in range(group_size)]  # row p*G+g belongs to prompt p
         total, comps = compute_rewards(texts, samples, cfg)
+        if stratify_cot_mode:
+            return np.asarray(total, dtype=np.float64), comps, cot_mode_strata(texts)
         return np.asarray(total, dtype=np.float64), comps
 
     return reward_fn
@@ -89,7 +102,7 @@ def run(recipe: GRPORecipe) -> list[dict]:
     prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
-    history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards), recipe.train, env, grammar=grammar)
+    history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode), recipe.train, env, grammar=grammar)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
