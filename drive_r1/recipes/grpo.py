@@ -102,7 +102,8 @@ def run(recipe: GRPORecipe) -> list[dict]:
     prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
-    history = grpo_train(model, prompts, make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode), recipe.train, env, grammar=grammar)
+    reward_fn = make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode)
+    history = grpo_train(model, prompts, reward_fn, recipe.train, env, grammar=grammar)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
