@@ -17,6 +17,13 @@ LOSS_TYPES = ("grpo", "dapo", "dr_grpo")
 SCALE_REWARDS = ("group", "batch", "none")
 
 
+def same_stratum(strata: torch.Tensor, group_size: int) -> torch.Tensor:
+    """[B] int -> [P, G, G] float: 1 where rows i and j of a group share a stratum (the diagonal included), so
+    `.sum(2)` is each row's stratum size."""
+    s = strata.view(-1, group_size)  # [P, G]
+    return (s[:, :, None] == s[:, None, :]).float()  # [P, G, G]
+
+
 def group_advantages(
     rewards: torch.Tensor,  # [B] float
     group_size: int,
@@ -53,9 +60,8 @@ def group_advantages(
     else:
         if strata.shape != rewards.shape:
             raise ValueError(f"strata must be [{rewards.numel()}] like rewards, got shape {tuple(strata.shape)}")
-        s = strata.to(r.device).view(-1, group_size)  # [P, G]
-        same = (s[:, :, None] == s[:, None, :]).float()  # [P, G, G]: row i and row j share a stratum
-        n_same = same.sum(dim=2)  # [P, G], >= 1 (a row shares with itself)
+        same = same_stratum(strata.to(r.device), group_size)  # [P, G, G]
+        n_same = same.sum(dim=2)  # [P, G], >= 1
         mean = (same @ r[:, :, None]).squeeze(2) / n_same  # [P, G]: each row's stratum mean
         alone = n_same == 1
     centred = r - mean  # [P, G]

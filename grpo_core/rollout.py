@@ -15,7 +15,7 @@ import torch
 from grpo_core.config import GRPOConfig
 from grpo_core.dist import DistEnv, rank_seed, reduce_sums
 from grpo_core.logprobs import completion_logprobs
-from grpo_core.losses import group_advantages
+from grpo_core.losses import group_advantages, same_stratum
 from grpo_core.metrics import Sums
 from grpo_core.policy import Completions, SamplingParams
 
@@ -127,7 +127,7 @@ def rollout(
     sums.add("groups/zero_std", zero_std.sum().item())
     if strata is not None:  # rows alone in their stratum (advantage 0), and groups that hold more than one stratum
         s = strata.view(-1, g)
-        sums.add("rows/alone", ((s[:, :, None] == s[:, None, :]).sum(2) == 1).sum().item())
+        sums.add("rows/alone", (same_stratum(strata, g).sum(2) == 1).sum().item())
         sums.add("groups/mixed", (s.amax(1) != s.amin(1)).sum().item())
     sums.add("groups/n", zero_std.numel())
     sums.add_values("completion/length", comp.lengths.float())

@@ -142,3 +142,13 @@ def test_reward_fn_with_strata_of_the_wrong_shape_is_a_clear_error():
         return r, {}, torch.zeros(3, dtype=torch.long)
     with pytest.raises(ValueError, match="strata of shape"):
         grpo_train(ToyPolicy(), PROMPTS, bad, _cfg(steps=1), env=DistEnv())
+
+
+def test_strata_metrics_count_lone_rows_and_mixed_groups():
+    # strata [0, 0, 1, 2] in every group of 4: rows 3 and 4 are alone (half the rows), every group is mixed
+    def fn(prompts, comp, g):
+        r, _ = even_share(prompts, comp, g)
+        return r, {"even": r}, torch.tensor([0, 0, 1, 2]).repeat(comp.ids.shape[0] // 4)
+    m = grpo_train(ToyPolicy(), PROMPTS, fn, _cfg(steps=1), env=DistEnv())[0]
+    assert m["reward/strata_alone_frac"] == 0.5
+    assert m["reward/strata_mixed_frac"] == 1.0

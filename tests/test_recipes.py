@@ -220,4 +220,6 @@ def test_cot_mode_strata_reads_the_mode_of_each_completion():
     short = "<think>Light: none. Nothing blocks my lane, so I keep speed.</think>\n<trajectory>[(1.00, 0.00)]"
     long = f"<think>Light: none. {LONG_LABELS[0]} Nothing to obey. Meta-action: straight, keep speed.</think>"
     no_think = "<trajectory>[(1.00, 0.00)]</trajectory>"
-    assert cot_mode_strata([short, long, no_think, long]).tolist() == [0, 1, 0, 1]
+    from rewards.parse import parse_many
+
+    assert cot_mode_strata(parse_many([short, long, no_think, long])).tolist() == [0, 1, 0, 1]

@@ -38,7 +38,7 @@ from grpo_core.dist import init_distributed
 from grpo_core.grpo import grpo_train
 from grpo_core.policy import Completions
 from rewards import RewardConfig, compute_rewards
-from rewards.parse import parse_output
+from rewards.parse import Parsed, parse_many
 from vlm import Tokenizer
 
 
@@ -68,18 +68,18 @@ def decode_completions(tok: Tokenizer, c: Completions) -> list[str]:
     return tok.decode_batch([row[:n] for row, n in zip(ids, lengths)], skip_special_tokens=False)
 
 
-def cot_mode_strata(texts: Sequence[str]) -> np.ndarray:
+def cot_mode_strata(parsed: Sequence[Parsed]) -> np.ndarray:
     """[B] int: 1 where the completion's reasoning is a long CoT, 0 for a short one or none."""
-    return np.array([cot_mode_of(parse_output(t).think) == "long" for t in texts], dtype=np.int64)
+    return np.array([cot_mode_of(p.think) == "long" for p in parsed], dtype=np.int64)
 
 
 def make_reward_fn(tok: Tokenizer, cfg: RewardConfig, stratify_cot_mode: bool = False):
     def reward_fn(prompts: Sequence[DrivePrompt], completions: Completions, group_size: int):
-        texts = decode_completions(tok, completions)
+        parsed = parse_many(decode_completions(tok, completions))  # once, for the rewards and the strata
         samples = [p.sample for p in prompts for _ in range(group_size)]  # row p*G+g belongs to prompt p
-        total, comps = compute_rewards(texts, samples, cfg)
+        total, comps = compute_rewards(parsed, samples, cfg)
         if stratify_cot_mode:
-            return np.asarray(total, dtype=np.float64), comps, cot_mode_strata(texts)
+            return np.asarray(total, dtype=np.float64), comps, cot_mode_strata(parsed)
         return np.asarray(total, dtype=np.float64), comps
 
     return reward_fn
