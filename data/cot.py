@@ -219,7 +219,7 @@ def fact_line(f: dict[str, Any]) -> str:
     (its distance and brake lights), lane, road. Each is a binary or few-way choice whose common answer ("none", "clear",
     "straight") is what a model that cannot yet see the fact writes.
 
-    Why (generator 1.3; the README's "Facts first" section): without it, the CoT's first words chose among 16 cues,
+    Why (generator 1.3; docs/EXPERIMENTS.md, "Facts first"): without it, the CoT's first words chose among 16 cues,
     and a model unsure of the image named a hazard that was not there. On a free road the tiny demo's short-only row
     wrote "A pedestrian is crossing" or "A stopped construction vehicle blocks my lane" and planned a stop. With the
     facts first it writes each fact the way stage-1 taught it to answer the same question."""

@@ -28,7 +28,7 @@ SYSTEM_PROMPT_NO_COT = "You are a driving planner. Plan in <trajectory></traject
 
 # Digits after the point in every waypoint a planner reads (the history) and writes (the plan). GPT-Driver writes 2,
 # and so do all presets; a checkpoint records its own (`vlm.VLMConfig.waypoint_decimals`). One decimal was tried on
-# tiny-vision and not kept (README, "Tried and not kept: one decimal").
+# tiny-vision and not kept (docs/EXPERIMENTS.md, "Tried and not kept: one decimal").
 WAYPOINT_DECIMALS = 2
 MAX_WAYPOINT_DECIMALS = 4
 
@@ -78,9 +78,9 @@ def format_user_prompt(sample: PlanningSample, with_images: bool = True, decimal
     With `with_images=False` the placeholders are left out: the no-image ablation sees only the text.
 
     The constant-velocity plan is a function of the history, so it adds no information; it spares a small LM the
-    arithmetic of extrapolating it, which a model trained from random weights in minutes does not learn (README,
-    "The constant-velocity plan in the prompt"). The plan's k-th point then sits a fixed number of tokens before
-    the k-th waypoint of a no-CoT answer.
+    arithmetic of extrapolating it, which a model trained from random weights in minutes does not learn
+    (docs/EXPERIMENTS.md, "The constant-velocity plan in the prompt"). The plan's k-th point then sits a fixed
+    number of tokens before the k-th waypoint of a no-CoT answer.
     """
     st = sample.ego_status
     lines = []

@@ -15,8 +15,8 @@ per digit rather than metres.
 
 The planner's recipes start the loss at `<trajectory>` (`start_id`): the CoT's numbers are labels ("25 to 50 m
 ahead" is one of four brackets), not quantities. Measured on the built-in world, the loss helped the no-CoT rows
-and hurt the CoT rows, from `<trajectory>` on as much as on every number (README, "What the world affords, and a
-number-token loss"); every preset leaves it off.
+and hurt the CoT rows, from `<trajectory>` on as much as on every number (docs/EXPERIMENTS.md, "What the world
+affords, and a number-token loss"); every preset leaves it off.
 
 Shapes: K = number tokens in the vocabulary, N = number targets in a batch.
 """

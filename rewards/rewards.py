@@ -171,7 +171,7 @@ def cue_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample]
     """[B] in [0, 1]: 0.5 when the reasoning's decision sentence names the reference's cue family ("a red light",
     "a stopped vehicle blocks my lane"), 0.5 more when its facts match too (red, the trailer); 0 without a
     decision sentence or without a reference cue. The paper's rewards do not score the reasoning, and the demo's
-    4.4 M-parameter model drifts to one stock cue under them (README, "A cue term in the GRPO reward")."""
+    4.4 M-parameter model drifts to one stock cue under them (docs/EXPERIMENTS.md, "A cue term in the GRPO reward")."""
     out = np.zeros(len(samples))
     for i, (p, ref) in enumerate(zip(_as_parsed(parsed), reference_decisions(samples))):
         got = parse_decision(p.think) if ref is not None and p.think else None
@@ -184,7 +184,7 @@ def facts_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSampl
     """[B] in [0, 1]: the share of the reference fact line's clauses ("Light: red, 25 to 50 m ahead.", ...) that
     the reasoning opens with, each in its place (`data.cot.parse_fact_line`); 0 without reasoning or without a
     reference fact line. A clause inserted or dropped shifts the ones after it, so the term also holds the line's
-    form, which no other reward reads (README, "A facts term in the GRPO reward")."""
+    form, which no other reward reads (docs/EXPERIMENTS.md, "A facts term in the GRPO reward")."""
     out = np.zeros(len(samples))
     for i, (p, s) in enumerate(zip(_as_parsed(parsed), samples)):
         ref = parse_fact_line(s.cot.get("short", ""))
@@ -199,8 +199,8 @@ def mode_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample
     sample (`cot_mode`, from the no-CoT model's error), 0 otherwise and for samples without one. Sampled long CoTs
     score lower than short ones on every other reward, even in the scenes the split calls hard, so plain GRPO turns
     the fast-and-slow model into a short-CoT one. At weight 1 this term kept the long CoTs (43 of 200 val CoTs, 46 at
-    the start) but not the plan (L2 1.09 -> 1.21 m; README, "Smaller batches, and GRPO from a better start"). The
-    demo's answer is the GRPO recipe's `stratify_cot_mode` instead (README, "Why GRPO lost")."""
+    the start) but not the plan (L2 1.09 -> 1.21 m; docs/EXPERIMENTS.md, "Smaller batches, and GRPO from a better
+    start"). The demo's answer is the GRPO recipe's `stratify_cot_mode` instead (README, "Why GRPO lost")."""
     out = np.zeros(len(samples))
     for i, (p, s) in enumerate(zip(_as_parsed(parsed), samples)):
         if s.cot_mode is not None and cot_mode_of(p.think) == s.cot_mode:

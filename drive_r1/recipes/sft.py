@@ -67,7 +67,7 @@ class SFTRecipe:
     # Stage-1 only: the same weights on the tokens of each answer line (a question's answers keep their total
     # weight; free-text answers weigh 1). Without it the demo's stage-1 answers "no" to every pedestrian and
     # blocked-lane question of val; with it, it says them, and says the rare answer of other questions too often
-    # (README, "Rare facts in stage-1"). Off in every preset.
+    # (docs/EXPERIMENTS.md, "Rare facts in stage-1"). Off in every preset.
     qa_balance: float = 0.0  # stage qa: answer-token loss weight (its count)^-qa_balance per question; 0 = off
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
