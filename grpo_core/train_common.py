@@ -8,6 +8,7 @@ import json
 import math
 import os
 import re
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,9 +77,68 @@ def stream_take(n_items: int, cursor: int, k: int, seed: int) -> list[int]:
     return out
 
 
+X86_BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})  # /proc/cpuinfo flags of x86 CPUs with bf16 matmul units
+
+
+def _x86_cpu_flags() -> set[str] | None:
+    """The x86 CPU's feature flags from /proc/cpuinfo; None off Linux or on other architectures."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.partition(":")[2].split())
+    except OSError:
+        pass
+    return None
+
+
+def _bf16_matmul_faster() -> bool:
+    """Time one 256-square matmul in bf16 and in fp32 (best of three each, after a warm-up)."""
+    import time
+
+    def best(dtype: torch.dtype) -> float:
+        a = torch.ones(256, 256, dtype=dtype)
+        a @ a
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter()
+            a @ a
+            ts.append(time.perf_counter() - t)
+        return min(ts)
+
+    return best(torch.bfloat16) < best(torch.float32)
+
+
+@functools.lru_cache(maxsize=None)
+def bf16_native(device_type: str) -> bool:
+    """Whether bf16 autocast pays on this device type. CUDA: the GPU supports bf16. CPU: an x86 CPU with AMX-BF16
+    or AVX512-BF16 (read from /proc/cpuinfo), or elsewhere a bf16 matmul that times faster than fp32. Without such
+    units torch emulates bf16: measured on a 2-core AMD EPYC with AVX2 only, a 512-square bf16 matmul took 284 ms
+    against 5 ms in fp32, so `make demo` in bf16 would take hours. Other devices (Ascend NPUs): True."""
+    if device_type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device_type != "cpu":
+        return True
+    flags = _x86_cpu_flags()
+    if flags is not None:
+        return bool(flags & X86_BF16_FLAGS)
+    return _bf16_matmul_faster()
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_no_bf16(device_type: str) -> None:
+    print(f"note: bf16 = true, but this {device_type} has no native bf16 (on CPUs: AMX-BF16 or AVX512-BF16), where "
+          "bf16 runs tens of times slower than fp32; running in fp32 (results differ slightly from a bf16 run)",
+          file=sys.stderr)
+
+
 def autocast(device: torch.device, enabled: bool):
-    """bf16 autocast on the device's type (cpu, cuda, npu); a no-op context when disabled."""
+    """bf16 autocast on the device's type (cpu, cuda, npu); a no-op context when disabled, and when the device has
+    no native bf16 (`bf16_native`; a note on stderr says so once per process)."""
     if not enabled:
+        return contextlib.nullcontext()
+    if not bf16_native(device.type):
+        _warn_no_bf16(device.type)
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
 

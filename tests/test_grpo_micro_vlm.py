@@ -94,7 +94,9 @@ def flat_params(model: nn.Module) -> torch.Tensor:
     return torch.cat([p.detach().reshape(-1) for p in model.parameters()])
 
 
-def test_micro_vlm_grpo_steps_bf16_checkpointing_and_context_reuse():
+def test_micro_vlm_grpo_steps_bf16_checkpointing_and_context_reuse(monkeypatch):
+    # bf16 even on a CPU without native bf16 units, where autocast would otherwise fall back to fp32
+    monkeypatch.setattr("grpo_core.train_common.bf16_native", lambda device_type: True)
     policy = ReplayPolicy(build_micro())
     before = flat_params(policy)
     hist = grpo_train(policy, make_prompts(4), reward_fn, micro_cfg(steps=2, bf16=True, gradient_checkpointing=True),
