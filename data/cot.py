@@ -3,7 +3,8 @@
 Both CoTs open with the fact line (`fact_line`): what the six stage-1 perception questions ask, in their order,
 one short fixed-form clause each ("Light: red, 25 to 50 m ahead. Pedestrian: none. ..."). The long CoT then walks the
 five domains in order, one labelled sentence each (LONG_LABELS), and ends with the decision line from
-`data.text.format_decision`. The short CoT then has one sentence naming the decisive cue plus the decision line.
+`data.text.format_decision`. The short CoT then has one sentence naming the decisive cue, under the long
+CoT's last label ("Ego decision:"), plus the decision line.
 Both say the visual fact the decision hinges on ("the traffic light shows red"), in one fixed phrasing per cue
 (CUE_TEMPLATES), so the text is right only when the image was read. The other sentences' phrasings are drawn with the
 caller's seeded generator, so a seed fixes the text.
@@ -273,9 +274,19 @@ def long_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
 
 
 def short_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
-    """The fact line, one sentence naming the decisive cue and the action, then the decision line."""
+    """The fact line, one sentence naming the decisive cue and the action under the long CoT's last label
+    ("Ego decision: The light ahead is red, so I slow to a stop."), then the decision line.
+
+    Why the label (generator 1.4): the first word after the fact line chooses the CoT's mode. The long CoT's is its
+    label, one token; without a label of its own the short CoT's first word ("The", "A", "I", "Nothing") also began
+    the cue, so it chose the mode and the cue at once. GRPO with advantages taken within each mode then still
+    pushed towards the short mode: rewarding the better cue opening raises the log-sum-exp of the short openings,
+    and nothing moves the long one. In a simulation of the branch alone (free logits, p(long) 0.5, a reward only
+    for the cue), 300 within-mode steps moved p(long) to 0.19 (20 seeds, std 0.005), and with a label for each mode
+    not at all. Now each mode opens with one label token, and the cue is chosen after it."""
     cue = _cue_sentence(f)
-    return f"{fact_line(f)} {cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}. {format_decision(f['meta_action'])}"
+    return (f"{fact_line(f)} {LONG_LABELS[-1]} {cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}. "
+            f"{format_decision(f['meta_action'])}")
 
 
 def _qa_light(f, rng):

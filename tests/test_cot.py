@@ -5,7 +5,17 @@ import re
 import numpy as np
 import pytest
 
-from data.cot import BRACKETS, FAR, LONG_LABELS, distance_bracket, fact_line, long_cot, qa_pairs, short_cot
+from data.cot import (
+    BRACKETS,
+    FAR,
+    LONG_LABELS,
+    distance_bracket,
+    fact_line,
+    long_cot,
+    parse_decision,
+    qa_pairs,
+    short_cot,
+)
 from data.schema import QA_DOMAINS
 from data.text import format_decision
 from data.world import synth_sample
@@ -36,8 +46,21 @@ def test_short_cot_is_short_and_ends_with_the_decision(items):
         text = it.sample.cot["short"]
         assert text.endswith(format_decision(it.sample.meta_action))
         rest = text.removeprefix(fact_line(it.facts) + " ")
-        assert rest != text and len(rest.split()) <= 25, text
+        assert rest != text and len(rest.split()) <= 27, text
         assert 1 <= len(re.findall(r"[.!?](\s|$)", rest)) <= 2, text
+
+
+def test_each_cot_mode_opens_with_its_own_label_after_the_facts(items):
+    """The first word after the fact line chooses the mode and nothing else: the long CoT's first label, or the
+    short CoT's "Ego decision:" (the long CoT's last). The cue comes after it, so GRPO can learn the cue within a
+    mode without moving the mode (data.cot.short_cot says why)."""
+    for it in items:
+        facts = fact_line(it.facts) + " "
+        long_rest, short_rest = (it.sample.cot[m].removeprefix(facts) for m in ("long", "short"))
+        assert long_rest.startswith(LONG_LABELS[0] + " "), long_rest
+        assert short_rest.startswith(LONG_LABELS[-1] + " "), short_rest
+        assert long_rest.split()[0] != short_rest.split()[0]
+        assert parse_decision(it.sample.cot["short"]) == parse_decision(it.sample.cot["long"])
 
 
 def test_fact_line_by_hand():
@@ -156,8 +179,7 @@ def test_one_phrasing_per_cue_and_no_two_cues_open_alike(items):
         for mode in ("short", "long"):
             text = it.sample.cot[mode]
             (fam, *_), _ = parse_decision(text)
-            clause = (text[text.rfind(LONG_LABELS[-1]) + len(LONG_LABELS[-1]):] if mode == "long"
-                      else text.removeprefix(fact_line(it.facts) + " "))
+            clause = text[text.rfind(LONG_LABELS[-1]) + len(LONG_LABELS[-1]):]  # both modes label the decision
             clause = clause.strip().split(", so I ")[0]
             assert _template_regex(CUE_TEMPLATES[fam][0]).fullmatch(clause), (fam, clause)
             group = "pedestrian" if fam.startswith("pedestrian") else fam

@@ -18,7 +18,8 @@ from .render import CAMERAS, render_cameras
 
 # 1.1: BEV zoomed in sideways, larger light cues; one QA set for all. 1.2: one phrasing per CoT cue (data.cot)
 # 1.3: both CoTs open with the perception facts (data.cot.fact_line)
-GENERATOR_VERSION = "1.3.0"
+# 1.4: the short CoT's decision sentence opens with the label "Ego decision:", so each mode opens with one label
+GENERATOR_VERSION = "1.4.0"
 SPLIT_IDS = {"train": 0, "val": 1}  # separate random streams, so val never repeats a train scene
 
 
