@@ -1,7 +1,8 @@
 """Sampler throughput: our prefix-shared KV-cache sampler vs transformers' `generate`, on the SAME `small` weights.
 
 Batch 24 = 4 prompts x G 6, 128 new tokens each (no stop tokens, so every row runs to the end), fp32 for both,
-plus our bf16 number. Runs are interleaved in one process and the median of `--repeats` is reported.
+plus our bf16 number where the CPU has native bf16 (`grpo_core.train_common.bf16_native`). Runs are interleaved
+in one process and the median of `--repeats` is reported.
 The last line is JSON: {"ours_tok_s", "hf_tok_s", "ratio", ...}.
 
     python -m bench.generate [--repeats 3] [--new-tokens 128]
@@ -17,6 +18,7 @@ import time
 
 import torch
 
+from grpo_core.train_common import bf16_native
 from vlm import VLM, VLMPrompt, preset
 from vlm.sampler import SamplingParams, left_pad
 
@@ -84,17 +86,24 @@ def main(argv: list[str] | None = None) -> int:
     cfg = preset("small", text_only=True)
     model = VLM(cfg).init_weights().eval()
     hf = hf_from_ours(model)
-    bf16 = VLM(cfg).eval()
-    bf16.load_state_dict(model.state_dict())
-    bf16 = bf16.to(torch.bfloat16)
+    bf16 = None
+    if bf16_native("cpu"):
+        bf16 = VLM(cfg).eval()
+        bf16.load_state_dict(model.state_dict())
+        bf16 = bf16.to(torch.bfloat16)
+    else:  # emulated bf16 runs tens of times slower than fp32: not worth a column
+        print("no native bf16 on this CPU (AMX-BF16 or AVX512-BF16): the bf16 column is skipped", flush=True)
     ps = prompts(cfg.lm.vocab_size, [int(x) for x in args.prompt_lens.split(",")])
     new, g = args.new_tokens, args.group
     run_ours(model, ps, g, 8, 0)  # warm-up: allocator, kernels
     run_hf(hf, ps, g, 8, 0)
-    run_ours(bf16, ps, g, 8, 0)
-    rates: dict[str, list[float]] = {"ours": [], "hf": [], "ours_bf16": []}
+    runs = [("ours", run_ours, model), ("hf", run_hf, hf)]
+    if bf16 is not None:
+        run_ours(bf16, ps, g, 8, 0)
+        runs.append(("ours_bf16", run_ours, bf16))
+    rates: dict[str, list[float]] = {name: [] for name, _, _ in runs}
     for r in range(args.repeats):
-        for name, fn, m in (("ours", run_ours, model), ("hf", run_hf, hf), ("ours_bf16", run_ours, bf16)):
+        for name, fn, m in runs:
             dt, n = fn(m, ps, g, new, r)
             assert n == len(ps) * g * new, (name, n)
             rates[name].append(n / dt)
@@ -107,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         "ours_tok_s": round(med["ours"], 1),
         "hf_tok_s": round(med["hf"], 1),
         "ratio": round(med["ours"] / med["hf"], 2),
-        "ours_bf16_tok_s": round(med["ours_bf16"], 1),
+        "ours_bf16_tok_s": round(med["ours_bf16"], 1) if "ours_bf16" in med else None,
         # ours/hf within each repeat: steadier than the ratio of medians when other jobs share the cores
         "ratio_per_repeat": [round(a / b, 2) for a, b in zip(rates["ours"], rates["hf"])],
         "batch": len(ps) * g,
