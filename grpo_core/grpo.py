@@ -89,7 +89,8 @@ def grpo_update(policy: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig, denom: 
         old = logp.detach() if b.old_logp is None else b.old_logp[sl]
         ref = None if b.ref_logp is None else b.ref_logp[sl]
         tok_loss, s = grpo_token_loss(
-            logp, old, ref, b.advantages[sl], mask, cfg.beta, cfg.epsilon, cfg.eps_high, cfg.log_ratio_clamp
+            logp, old, ref, b.advantages[sl], mask, cfg.beta, cfg.epsilon, cfg.eps_high, cfg.log_ratio_clamp,
+            None if b.kl_weight is None else b.kl_weight[sl],
         )
         loss = aggregate_loss(tok_loss, mask, cfg.loss_type, denom)
         loss.backward()
@@ -138,6 +139,7 @@ def grpo_train(
     env: DistEnv | None = None,
     ref_policy: Any | None = None,
     grammar: Any = None,
+    kl_weight_fn: Any = None,
 ) -> list[dict[str, float]]:
     """Train `policy` (a grpo_core.policy.Policy nn.Module, already on its device) with GRPO.
 
@@ -147,6 +149,8 @@ def grpo_train(
     deep copy of the policy at start).
     grammar: a token automaton (`SamplingParams.grammar`): rollouts are drawn under it, and the policy, old and
     reference log-probs, the ratio and the KL are all those of the masked policies. None: the plain policy.
+    kl_weight_fn(ids [B, Tc], gen_mask [B, Tc]) -> [B, Tc] float: a per-token weight on the KL term (beta * w * k3),
+    computed once per rollout. drive-r1 weighs up the token that chooses the CoT mode. None: 1 everywhere.
     Returns the per-step metrics (reduced over ranks; identical on every rank).
     """
     cfg.validate()
@@ -176,7 +180,7 @@ def grpo_train(
         policy.eval()
         with torch.no_grad(), autocast(device, cfg.bf16):
             ctx = policy.prepare(local)
-            batch = rollout(env, policy, ctx, local, reward_fn, cfg, run.step, sums, grammar)
+            batch = rollout(env, policy, ctx, local, reward_fn, cfg, run.step, sums, grammar, kl_weight_fn)
         if reward_names is None:
             reward_names = [k[len("reward/") : -len(".n")] for k in sorted(sums.s) if k.startswith("reward/")
                             and k.endswith(".n") and k != "reward/total.n"]

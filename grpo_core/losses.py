@@ -174,10 +174,13 @@ def grpo_token_loss(
     eps_low: float = 0.2,
     eps_high: float = 0.2,
     clamp: float = 20.0,
+    kl_weight: torch.Tensor | None = None,  # [B, T] float, optional
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Per-token GRPO loss [B, T] = clipped surrogate + beta * k3, plus masked *sums* for exact metric reduction.
+    """Per-token GRPO loss [B, T] = clipped surrogate + beta * w * k3, plus masked *sums* for exact metric reduction.
 
-    The sums (`kl`, `clip_low`, `clip_high`, `tokens`) are detached; divide by the reduced `tokens` for means.
+    `kl_weight` (w, default 1 everywhere) scales the KL term token by token, so that chosen tokens are held closer to
+    the reference than the rest. The sums (`kl`, `clip_low`, `clip_high`, `tokens`) are detached and unweighted;
+    divide by the reduced `tokens` for means.
     """
     loss, low, high = clipped_surrogate(logp, old_logp, advantages, eps_low, eps_high, clamp)
     sums: dict[str, torch.Tensor] = {}
@@ -185,7 +188,7 @@ def grpo_token_loss(
         if ref_logp is None:
             raise ValueError("beta != 0 needs reference log-probs")
         kl = k3_kl(logp, ref_logp, clamp)
-        loss = loss + beta * kl
+        loss = loss + beta * (kl if kl_weight is None else kl * kl_weight)
         sums["kl"] = masked_sum(kl.detach(), mask)
     else:
         sums["kl"] = logp.new_zeros(())

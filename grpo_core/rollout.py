@@ -37,6 +37,7 @@ class RolloutBatch:
     ref_logp: torch.Tensor | None = None  # [B, Tc], only when beta > 0
     allowed: torch.Tensor | None = None  # [S, V] bool, with a grammar: the tokens each automaton state allows
     states: torch.Tensor | None = None  # [B, Tc] long, with a grammar: the state each token was drawn in
+    kl_weight: torch.Tensor | None = None  # [B, Tc] float, with a kl_weight_fn: each token's weight on the KL term
 
 
 def _as_rewards(x: Any, n: int, what: str) -> torch.Tensor:
@@ -87,10 +88,12 @@ def rollout(
     step: int,
     sums: Sums,
     grammar: Any = None,
+    kl_weight_fn: Any = None,
 ) -> RolloutBatch:
     """Sample, score and compute advantages for this rank's prompts. Adds reward/length metrics to `sums`.
     grammar: a token automaton (`SamplingParams.grammar`) the rollout is sampled under; the batch keeps each
-    token's state, so that every later log-prob pass masks it the same way."""
+    token's state, so that every later log-prob pass masks it the same way.
+    kl_weight_fn(ids [B, Tc], gen_mask [B, Tc]) -> [B, Tc]: each kept row's per-token weight on the KL term."""
     g = cfg.group_size
     device = policy.output_embedding().device
     gen = torch.Generator(device=device).manual_seed(rank_seed(cfg.seed, step, env.rank))
@@ -143,6 +146,12 @@ def rollout(
     if cfg.mask_truncated:
         loss_mask = gen_mask & comp.finished.bool().index_select(0, keep_dev)[:, None]
     ids = comp.ids.index_select(0, keep_dev)
+    kl_weight = None
+    if kl_weight_fn is not None:
+        kl_weight = torch.as_tensor(kl_weight_fn(ids, gen_mask), dtype=torch.float32, device=device)
+        if kl_weight.shape != ids.shape:
+            raise ValueError(f"kl_weight_fn returned shape {tuple(kl_weight.shape)}; expected {tuple(ids.shape)} "
+                             "(one weight per completion token)")
     return RolloutBatch(
         prompt_index=(keep // g).to(device),
         ids=ids,
@@ -151,4 +160,5 @@ def rollout(
         advantages=adv.index_select(0, keep).to(device),
         allowed=None if grammar is None else grammar.allowed.to(device),
         states=None if grammar is None else grammar.states(ids),
+        kl_weight=kl_weight,
     )

@@ -144,6 +144,21 @@ def test_reward_fn_with_strata_of_the_wrong_shape_is_a_clear_error():
         grpo_train(ToyPolicy(), PROMPTS, bad, _cfg(steps=1), env=DistEnv())
 
 
+def test_kl_weight_fn_holds_its_tokens_to_the_reference_and_a_wrong_shape_is_a_clear_error():
+    # Weighing up the KL on every token keeps the policy nearer the reference than the plain step does.
+    def kl_after(fn):
+        torch.manual_seed(0)
+        h = grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(steps=4, lr=2e-2, beta=0.1), env=DistEnv(),
+                       kl_weight_fn=fn)
+        return h[-1]["train/kl"]
+    plain = kl_after(None)
+    held = kl_after(lambda ids, mask: torch.full(ids.shape, 50.0))
+    assert held < 0.5 * plain, (held, plain)
+    with pytest.raises(ValueError, match="kl_weight_fn returned shape"):
+        grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(steps=1), env=DistEnv(),
+                   kl_weight_fn=lambda ids, mask: torch.ones(ids.shape[0]))
+
+
 def test_strata_metrics_count_lone_rows_and_mixed_groups():
     # strata [0, 0, 1, 2] in every group of 4: rows 3 and 4 are alone (half the rows), every group is mixed
     def fn(prompts, comp, g):

@@ -135,6 +135,21 @@ def test_grpo_token_loss_combines_surrogate_and_beta_kl():
     assert sums["clip_high"].item() == 1.0 and sums["clip_low"].item() == 0.0 and sums["tokens"].item() == 2.0
 
 
+def test_kl_weight_scales_the_kl_term_token_by_token_and_not_the_metric():
+    logp = torch.log(torch.tensor([[0.5, 0.6, 0.3]]))
+    ref = torch.log(torch.tensor([[0.25, 0.3, 0.3]]))
+    old = logp.detach()
+    mask = torch.tensor([[True, True, True]])
+    kl = [r / p - math.log(r / p) - 1.0 for p, r in ((0.5, 0.25), (0.6, 0.3), (0.3, 0.3))]  # k3, by hand
+    w = torch.tensor([[1.0, 30.0, 5.0]])
+    loss, sums = grpo_token_loss(logp, old, ref, torch.tensor([0.5]), mask, beta=0.1, kl_weight=w)
+    assert loss.squeeze(0).tolist() == pytest.approx([-0.5 + 0.1 * kl[0], -0.5 + 3.0 * kl[1], -0.5], abs=1e-6)
+    assert sums["kl"].item() == pytest.approx(sum(kl), abs=1e-6)  # the logged KL stays unweighted
+    plain, _ = grpo_token_loss(logp, old, ref, torch.tensor([0.5]), mask, beta=0.1)
+    ones, _ = grpo_token_loss(logp, old, ref, torch.tensor([0.5]), mask, beta=0.1, kl_weight=torch.ones(1, 3))
+    assert torch.equal(plain, ones)
+
+
 # ---- aggregation -------------------------------------------------------------------------------------------
 
 

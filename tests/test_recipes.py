@@ -141,7 +141,7 @@ def _grpo(world, out, nproc):
     args = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={out}",
             "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
             "--set", "train.steps=2", "--set", "train.progress=false", "--set", "train.max_new_tokens=12",
-            "--set", "stratify_cot_mode=true"]
+            "--set", "stratify_cot_mode=true", "--set", "mode_kl_weight=30"]
     if nproc == 1:
         cmd = [sys.executable, "-m", "drive_r1.cli", *args]
     else:
@@ -158,6 +158,8 @@ def test_grpo_under_torchrun_same_metrics_structure(world, tmp_path):
     assert len(single) == len(double) == 2
     assert [sorted(r) for r in single] == [sorted(r) for r in double]
     assert all("reward/strata_mixed_frac" in r for r in single + double)  # stratify_cot_mode reached the engine
+    for run in ("one", "two"):  # the mode token's KL weight is part of the resolved config the run saved
+        assert "mode_kl_weight = 30.0" in (tmp_path / run / "config.toml").read_text()
     # Both runs saw the same global batch (prompts_per_step rows split over the ranks).
     assert [r["train/seqs"] for r in single] == [r["train/seqs"] for r in double]
     assert (tmp_path / "two" / "model" / "model.safetensors").is_file()
@@ -211,6 +213,21 @@ def test_eval_given_cot_on_a_no_cot_model_is_a_one_line_error(world, tmp_path):
     (run / "config.toml").write_text('target = "none"\n')
     one_line_error(cli("eval", "--model", str(run / "model"), "--data", str(world / "val.jsonl"), "--given-cot",
                        "short"), "given_cot")
+
+
+def test_mode_kl_weights_mark_the_first_mode_token_of_each_row(world):
+    import torch
+
+    from drive_r1.recipes.grpo import mode_kl_weights, mode_token_ids
+    from vlm import Tokenizer
+
+    tok = Tokenizer.from_file(world / "init" / "model" / "tokenizer.json")
+    t, e = mode_token_ids(tok)
+    assert tok.decode([t]) == " Traffic" and tok.decode([e]) == " Ego"
+    ids = torch.tensor([[5, t, 7, e, 9], [5, 6, e, 7, t], [5, 6, 7, 8, 9], [t, 6, 7, 0, 0]])
+    mask = torch.tensor([[1, 1, 1, 1, 1], [1, 1, 1, 1, 1], [1, 1, 1, 1, 1], [0, 1, 1, 0, 0]]).bool()
+    w = mode_kl_weights(ids, mask, (t, e), 30.0)
+    assert w.tolist() == [[1, 30, 1, 1, 1], [1, 1, 30, 1, 1], [1, 1, 1, 1, 1], [1, 1, 1, 1, 1]]
 
 
 def test_cot_mode_strata_reads_the_mode_of_each_completion():

@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
+import torch
 
-from data.cot import cot_mode_of
+from data.cot import LONG_LABELS, cot_mode_of
 from data.schema import read_samples
 from drive_r1.config import ConfigError, to_toml
 from drive_r1.recipes.common import (
@@ -54,6 +55,10 @@ class GRPORecipe:
     # grpo_core.losses.group_advantages' strata). Not the paper's. Sampled long CoTs score below short ones, so plain
     # GRPO turns a fast-and-slow model short on the hard scenes, where it plans worse after a short CoT (README).
     stratify_cot_mode: bool = False  # advantages within each group's long / short CoT rollouts (not the paper's)
+    # The KL term's weight on the token that chooses the CoT mode: the first " Traffic" (the long CoT's first label)
+    # or " Ego" (the short CoT's) of each completion; every other token keeps weight 1. Not the paper's. With strata
+    # the long mode's log-odds still fell on every val scene (README, "The branch token"); a weight of 30 held it.
+    mode_kl_weight: float = 1.0  # beta times this on the mode token's KL; 1 = the plain KL everywhere
     model: ModelSection = field(default_factory=ModelSection)  # model.init: the stage-2 SFT checkpoint
     data: DataSection = field(default_factory=DataSection)  # data.train: the prompts (planning samples)
     rewards: RewardConfig = field(default_factory=RewardConfig)  # T / F / R / M (+ optional C) switches and weights
@@ -71,6 +76,26 @@ def decode_completions(tok: Tokenizer, c: Completions) -> list[str]:
 def cot_mode_strata(parsed: Sequence[Parsed]) -> np.ndarray:
     """[B] int: 1 where the completion's reasoning is a long CoT, 0 for a short one or none."""
     return np.array([cot_mode_of(p.think) == "long" for p in parsed], dtype=np.int64)
+
+
+def mode_token_ids(tok: Tokenizer) -> list[int]:
+    """The ids of " Traffic" and " Ego", the first words of the long and short CoT after the fact line; each must be
+    one token of this tokenizer (a clear error otherwise)."""
+    out = []
+    for label in (LONG_LABELS[0], LONG_LABELS[-1]):
+        word = " " + label.split()[0]
+        ids = tok.encode("." + word)[1:]  # after a full stop, as after the fact line
+        if len(ids) != 1 or tok.decode(ids) != word:
+            raise ConfigError(f"mode_kl_weight needs {word!r} to be one token of this tokenizer; it is {len(ids)}")
+        out.append(ids[0])
+    return out
+
+
+def mode_kl_weights(ids: torch.Tensor, gen_mask: torch.Tensor, mode_ids: Sequence[int], weight: float) -> torch.Tensor:
+    """[B, Tc] float: `weight` at each row's first generated token among `mode_ids`, 1 elsewhere."""
+    hit = torch.isin(ids, torch.as_tensor(list(mode_ids), device=ids.device)) & gen_mask  # [B, Tc]
+    first = hit & (hit.long().cumsum(1) == 1)
+    return 1.0 + (weight - 1.0) * first.float()
 
 
 def make_reward_fn(tok: Tokenizer, cfg: RewardConfig, stratify_cot_mode: bool = False):
@@ -103,7 +128,13 @@ def run(recipe: GRPORecipe) -> list[dict]:
     recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
     reward_fn = make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode)
-    history = grpo_train(model, prompts, reward_fn, recipe.train, env, grammar=grammar)
+    kl_weight_fn = None
+    if recipe.mode_kl_weight != 1.0:
+        if recipe.mode_kl_weight < 0 or not recipe.cot:
+            raise ConfigError("config key 'mode_kl_weight' must be >= 0, for a CoT policy (cot = true)")
+        ids, w = mode_token_ids(tok), recipe.mode_kl_weight
+        kl_weight_fn = lambda c_ids, c_mask: mode_kl_weights(c_ids, c_mask, ids, w)  # noqa: E731
+    history = grpo_train(model, prompts, reward_fn, recipe.train, env, grammar=grammar, kl_weight_fn=kl_weight_fn)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 
