@@ -57,7 +57,8 @@ class GRPORecipe:
     stratify_cot_mode: bool = False  # advantages within each group's long / short CoT rollouts (not the paper's)
     # The KL term's weight on the token that chooses the CoT mode: the first " Traffic" (the long CoT's first label)
     # or " Ego" (the short CoT's) of each completion; every other token keeps weight 1. Not the paper's. With strata
-    # the long mode's log-odds still fell on every val scene (README, "The branch token"); a weight of 30 held it.
+    # the long mode's log-odds still fell on every val scene (README, "The branch token"); a weight of 30 cut the
+    # fall to a third in one draw.
     mode_kl_weight: float = 1.0  # beta times this on the mode token's KL; 1 = the plain KL everywhere
     model: ModelSection = field(default_factory=ModelSection)  # model.init: the stage-2 SFT checkpoint
     data: DataSection = field(default_factory=DataSection)  # data.train: the prompts (planning samples)
