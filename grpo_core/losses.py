@@ -41,12 +41,12 @@ def group_advantages(
     - A group whose rewards are all exactly equal gets A = 0 (not round-off noise); it carries no signal.
     - `strata`: a row is compared only with the rows of its group in the same stratum. The baseline is that
       stratum's mean (the scale stays the whole group's std), and a row alone in its stratum gets A = 0. The
-      advantages of each stratum then sum to zero. Where every stratum opens with a token of its own (a label)
-      and the logits are free, the update gives the label no gradient and learns within each stratum; in a
-      network the label shares weights with the tokens after it, whose updates can still move it. Where a stratum's first token
-      also carries a choice inside it, rewarding the better choice still raises that stratum's share: the
-      log-sum-exp of its openings rises (tests/test_strata_branch.py). drive-r1 passes the CoT mode here, and
-      each mode opens with its own label (`data.cot.short_cot`).
+      advantages of each stratum then sum to zero. Where every stratum opens with a token of its own (a label) and
+      the logits are free, the update gives the label no gradient and learns within each stratum; in a network the
+      label shares weights with the tokens after it, whose updates can still move it. Where a stratum's first
+      token also carries a choice inside it, rewarding the better choice still raises that stratum's share: the
+      log-sum-exp of its openings rises (tests/test_strata_branch.py). drive-r1 passes the CoT mode here, and each
+      mode opens with its own label (`data.cot.short_cot`).
 
     Returns (advantages [B] float32, zero_std [B // group_size] bool).
     """

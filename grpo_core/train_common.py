@@ -9,6 +9,7 @@ import math
 import os
 import re
 import sys
+import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,7 +95,6 @@ def _x86_cpu_flags() -> set[str] | None:
 
 def _bf16_matmul_faster() -> bool:
     """Time one 256-square matmul in bf16 and in fp32 (best of three each, after a warm-up)."""
-    import time
 
     def best(dtype: torch.dtype) -> float:
         a = torch.ones(256, 256, dtype=dtype)

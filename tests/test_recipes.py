@@ -215,6 +215,15 @@ def test_eval_given_cot_on_a_no_cot_model_is_a_one_line_error(world, tmp_path):
                        "short"), "given_cot")
 
 
+@pytest.mark.parametrize("bad", [["mode_kl_weight=-1"], ["mode_kl_weight=30", "train.beta=0"],
+                                 ["mode_kl_weight=30", "cot=false"]])
+def test_mode_kl_weight_without_a_kl_term_or_a_cot_is_a_one_line_error(world, tmp_path, bad):
+    sets = [x for kv in bad for x in ("--set", kv)]
+    proc = cli("train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
+               "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}", *sets)
+    one_line_error(proc, "mode_kl_weight")
+
+
 def test_mode_kl_weights_mark_the_first_mode_token_of_each_row(world):
     import torch
 

@@ -87,7 +87,7 @@ def mode_token_ids(tok: Tokenizer) -> list[int]:
         word = " " + label.split()[0]
         ids = tok.encode("." + word)[1:]  # after a full stop, as after the fact line
         if len(ids) != 1 or tok.decode(ids) != word:
-            raise ConfigError(f"mode_kl_weight needs {word!r} to be one token of this tokenizer; it is {len(ids)}")
+            raise ConfigError(f"mode_kl_weight needs {word!r} to be one token of this tokenizer; it is {len(ids)} tokens")
         out.append(ids[0])
     return out
 
@@ -131,8 +131,9 @@ def run(recipe: GRPORecipe) -> list[dict]:
     reward_fn = make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode)
     kl_weight_fn = None
     if recipe.mode_kl_weight != 1.0:
-        if recipe.mode_kl_weight < 0 or not recipe.cot:
-            raise ConfigError("config key 'mode_kl_weight' must be >= 0, for a CoT policy (cot = true)")
+        if recipe.mode_kl_weight < 0 or not recipe.cot or recipe.train.beta == 0:
+            raise ConfigError("config key 'mode_kl_weight' must be >= 0, for a CoT policy (cot = true) with a KL term "
+                              "(train.beta > 0)")
         ids, w = mode_token_ids(tok), recipe.mode_kl_weight
         kl_weight_fn = lambda c_ids, c_mask: mode_kl_weights(c_ids, c_mask, ids, w)  # noqa: E731
     history = grpo_train(model, prompts, reward_fn, recipe.train, env, grammar=grammar, kl_weight_fn=kl_weight_fn)
