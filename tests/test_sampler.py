@@ -342,3 +342,72 @@ def test_bf16_model_samples_and_recomputes_consistently(setup):
         ref_logp = torch.log_softmax(ref @ model.output_embedding().T, -1).gather(-1, out.ids[..., None])[..., 0]
     assert (logp - out.logprobs).abs().max().item() < 0.05  # bf16 rounding only (0.011 seen)
     assert (out.logprobs - ref_logp).abs().max().item() < 0.08  # and close to the fp32 model on the same text
+
+
+def _system_prompts(model: VLM, tok) -> list[VLMPrompt]:
+    """Three prompts that open with the same system message: two images, none, one image."""
+    n, size = model.cfg.image_tokens_per_image, model.cfg.vision.image_size
+    g = torch.Generator().manual_seed(7)
+    system = {"role": "system", "content": "You are a driving planner. Reason first, then plan the trajectory."}
+    out = []
+    for text in ("CAM_FRONT: <image>\nCAM_BACK: <image>\nkeep speed", "the car turns left and stops", "<image> go"):
+        k = text.count("<image>")
+        ids = encode_prompt(tok, [system, {"role": "user", "content": text}], n)
+        out.append(VLMPrompt(ids, torch.randn(k, 3, size, size, generator=g) if k else None))
+    return out
+
+
+def test_shared_prefix_len_by_hand(setup):
+    model, tok, _ = setup
+    img = model.cfg.img_context_token_id
+    t = lambda *xs: torch.tensor(xs)  # noqa: E731
+    old = model.shared_prefix_min
+    try:
+        model.shared_prefix_min = 2
+        assert model.shared_prefix_len([t(1, 2, 3, 4, 5), t(1, 2, 3, 9, 5)]) == 3
+        assert model.shared_prefix_len([t(1, 2, 3, 4), t(1, 2, 3, 4, 5)]) == 3  # each keeps one token of its own
+        assert model.shared_prefix_len([t(1, 2, img, img, 5), t(1, 2, img, img, 6)]) == 2  # stops at the image
+        assert model.shared_prefix_len([t(1, 2, 3), t(1, 9, 3)]) == 0  # 1 < shared_prefix_min
+        assert model.shared_prefix_len([t(1, 2, 3, 4)]) == 0  # one prompt: nothing to share
+        model.shared_prefix_min = 0
+        assert model.shared_prefix_len([t(1, 2, 3, 4, 5), t(1, 2, 3, 9, 5)]) == 0  # off
+    finally:
+        model.shared_prefix_min = old
+    prompts = _system_prompts(model, tok)
+    s = model.shared_prefix_len([torch.tensor(p.input_ids) for p in prompts])
+    user = tok.encode("<|im_start|>user\n")
+    assert s == prompts[0].input_ids.index(user[0], 1) + len(user)  # the system turn and "<|im_start|>user\n"
+    assert s >= model.shared_prefix_min
+
+
+def test_shared_prefix_equals_full_forward_and_unshared_grads(setup):
+    """The system prompt run once per batch: hidden states as a plain forward of each prompt + completion, and, in
+    float64 (in float32 rounding alone moves the embedding gradients by about 2 %), the same gradients as with
+    sharing turned off."""
+    model, tok, _ = setup
+    prompts = _system_prompts(model, tok)
+    g = torch.Generator().manual_seed(9)
+    rows = torch.tensor([2, 0, 1, 0])
+    comp = torch.randint(20, tok.vocab_size, (4, 6), generator=g)
+    mask = torch.ones(4, 6, dtype=torch.bool)
+    mask[1, 4:] = False
+    with torch.no_grad():
+        h = model.completion_hidden(model.prepare(prompts), rows, comp, mask)
+        for b, p in enumerate(rows.tolist()):
+            t = int(mask[b].sum())
+            ids = torch.tensor(prompts[p].input_ids + comp[b, :t].tolist())[None]
+            full = model.hidden_states(ids, pixel_values=prompts[p].pixel_values)[0]
+            n = len(prompts[p].input_ids)
+            assert (h[b, :t] - full[n - 1 : n - 1 + t]).abs().max().item() < 1e-5, b
+    m64 = _model()[0].double().train()
+    p64 = [VLMPrompt(p.input_ids, None if p.pixel_values is None else p.pixel_values.double()) for p in prompts]
+    grads = []
+    for share_min in (8, 0):
+        m64.zero_grad(set_to_none=True)
+        m64.shared_prefix_min = share_min
+        out = m64.completion_hidden(m64.prepare(p64), rows, comp, mask)
+        (out * mask[..., None]).pow(2).sum().backward()
+        grads.append({k: p.grad.clone() for k, p in m64.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and "language_model.model.embed_tokens.weight" in grads[0]
+    for k in grads[0]:
+        torch.testing.assert_close(grads[0][k], grads[1][k], atol=1e-9, rtol=1e-7, msg=k)

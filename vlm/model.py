@@ -264,9 +264,10 @@ class VLM(nn.Module):
                 cache[i] = f
         return cache
 
-    def _prompt_batch(self, ctx: VLMContext, index: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Left-padded embeddings [P, L, H] and valid mask [P, L] for the prompts `index` of ctx."""
-        ids, valid = sampler.left_pad([ctx.input_ids[i] for i in index], self.cfg.pad_token_id)
+    def _prompt_batch(self, ctx: VLMContext, index: list[int], start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Left-padded embeddings [P, L, H] and valid mask [P, L] for the prompts `index` of ctx, each from its
+        token `start` on (the tokens before it must hold no image)."""
+        ids, valid = sampler.left_pad([ctx.input_ids[i][start:] for i in index], self.cfg.pad_token_id)
         with_images = [i for i in index if self._has_images(ctx, i)]
         if not with_images:
             return self.embed(ids, valid, None), valid
@@ -297,12 +298,12 @@ class VLM(nn.Module):
     ) -> torch.Tensor:
         """Final hidden states [B, Tc, H] that predict each completion token (prompt's last token, then completion
         tokens 0 .. Tc-2). Each distinct prompt's prefix is computed once, its K/V expanded to the rows, then the
-        completion tokens attend to prefix + causal. Grad flows when enabled. completion_mask must be a prefix mask
-        (True then False), as the sampler returns it."""
+        completion tokens attend to prefix + causal; the opening tokens all the prompts share (a system prompt) are
+        computed once for the batch (`_prompt_states`). Grad flows when enabled. completion_mask must be a prefix
+        mask (True then False), as the sampler returns it."""
         uniq, rows = torch.unique(prompt_index, return_inverse=True)
-        embeds, valid = self._prompt_batch(ctx, uniq.tolist())
+        prefix_h, kvs, valid = self._prompt_states(ctx, uniq.tolist())
         lm = self.language_model.model
-        prefix_h, kvs = lm(embeds, sampler.left_padded_positions(valid), valid)
         first = prefix_h[:, -1].index_select(0, rows)[:, None]  # [B, 1, H]
         tc = completion_ids.shape[1]
         if tc <= 1:
@@ -313,6 +314,45 @@ class VLM(nn.Module):
         key_valid = torch.cat((valid.index_select(0, rows), completion_mask[:, :-1].bool()), dim=1)
         rest, _ = lm(x, pos, key_valid, kv_rows, valid.shape[1])
         return torch.cat((first, rest), dim=1)
+
+    # Prompts that open with at least this many identical text tokens run them once per batch (0 or less: never).
+    shared_prefix_min = 8
+
+    def shared_prefix_len(self, ids: Sequence[torch.Tensor]) -> int:
+        """How many opening tokens every prompt of `ids` has in common, up to its first image token and leaving each
+        prompt at least one token of its own; 0 below `shared_prefix_min` or for a single prompt."""
+        if len(ids) < 2 or self.shared_prefix_min <= 0:
+            return 0
+        n = min(int(x.shape[0]) for x in ids) - 1
+        if n < self.shared_prefix_min:
+            return 0
+        head = ids[0][:n]
+        same = torch.stack([x[:n] == head for x in ids[1:]]).all(0) & (head != self.cfg.img_context_token_id)  # [n]
+        s = int(same.long().cumprod(0).sum())
+        return s if s >= self.shared_prefix_min else 0
+
+    def _prompt_states(
+        self, ctx: VLMContext, index: list[int]
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
+        """The LM over the prompts `index` of ctx: final hidden states [P, L, H], each layer's (k, v)
+        [P, Hkv, L, D] and the key mask [P, L]. The opening tokens they share run once, as a [1, S] row whose K/V
+        the prompts' own tokens continue; the keys are then [shared S | left padding | own tokens], and every token
+        keeps the RoPE position it has alone."""
+        lm = self.language_model.model
+        s = self.shared_prefix_len([ctx.input_ids[i] for i in index])
+        if s == 0:
+            embeds, valid = self._prompt_batch(ctx, index)
+            h, kvs = lm(embeds, sampler.left_padded_positions(valid), valid)
+            return h, kvs, valid
+        head = ctx.input_ids[index[0]][None, :s]  # [1, S]
+        head_valid = torch.ones_like(head, dtype=torch.bool)
+        _, head_kv = lm(lm.embed_tokens(head), torch.arange(s, device=head.device)[None], head_valid)
+        embeds, own_valid = self._prompt_batch(ctx, index, start=s)  # [P, L-S, H]
+        p = len(index)
+        head_kv = [(k.expand(p, -1, -1, -1), v.expand(p, -1, -1, -1)) for k, v in head_kv]
+        valid = torch.cat((head_valid.expand(p, s), own_valid), dim=1)
+        h, kvs = lm(embeds, s + sampler.left_padded_positions(own_valid), valid, head_kv, s)
+        return h, kvs, valid
 
     def output_embedding(self) -> torch.Tensor:
         return self.language_model.lm_head.weight
