@@ -37,6 +37,7 @@ bench: bench-setup
 	$(PYTHON) -m bench.generate
 	$(PYTHON) -m bench.score
 	$(PYTHON) -m bench.grpo_step
+	$(PYTHON) -m bench.sft_step
 
 # The Drive-R1 pipeline on the built-in world (configs/$(PRESET)/). NPROC=2 runs each step under torchrun;
 # SET="key=value ..." overrides pipeline.toml keys.
