@@ -334,10 +334,11 @@ class VLM(nn.Module):
     def _prompt_states(
         self, ctx: VLMContext, index: list[int]
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
-        """The LM over the prompts `index` of ctx: final hidden states [P, L, H], each layer's (k, v)
-        [P, Hkv, L, D] and the key mask [P, L]. The opening tokens they share run once, as a [1, S] row whose K/V
-        the prompts' own tokens continue; the keys are then [shared S | left padding | own tokens], and every token
-        keeps the RoPE position it has alone."""
+        """The LM over the prompts `index` of ctx: final hidden states [P, T, H] of the tokens that ran per prompt
+        (the last one is each prompt's last token), each layer's (k, v) [P, Hkv, L, D] and the key mask [P, L]
+        over all L key slots. The opening S tokens they share run once, as a [1, S] row whose K/V the prompts' own
+        tokens continue (T = L - S); the keys are then [shared S | left padding | own tokens], and every token
+        keeps the RoPE position it has alone. With nothing shared, T = L."""
         lm = self.language_model.model
         s = self.shared_prefix_len([ctx.input_ids[i] for i in index])
         if s == 0:
