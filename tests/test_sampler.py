@@ -380,6 +380,29 @@ def test_shared_prefix_len_by_hand(setup):
     assert s >= model.shared_prefix_min
 
 
+def test_generation_with_a_shared_system_turn_equals_each_prompt_alone(setup):
+    """The prefill runs the shared system turn once for the batch; greedy text and log-probs as each prompt alone
+    (one prompt shares nothing) and as with sharing turned off."""
+    model, tok, _ = setup
+    prompts = _system_prompts(model, tok)
+    ctx = model.prepare(prompts)
+    assert model.shared_prefix_len(ctx.input_ids) > 0  # the batch takes the shared path
+    params = SamplingParams(max_new_tokens=12, greedy=True)
+    group = model.generate(ctx, 2, params)
+    model.shared_prefix_min = 0
+    try:
+        unshared = model.generate(model.prepare(prompts), 2, params)
+    finally:
+        model.shared_prefix_min = 8
+    assert torch.equal(group.ids, unshared.ids)
+    assert (group.logprobs - unshared.logprobs).abs().max().item() < 1e-5
+    for p, prompt in enumerate(prompts):
+        alone = model.generate(model.prepare([prompt]), 1, params)
+        assert torch.equal(group.ids[2 * p], alone.ids[0]) and torch.equal(group.ids[2 * p + 1], alone.ids[0]), p
+        assert torch.allclose(group.logprobs[2 * p], alone.logprobs[0], atol=1e-5)
+    assert not torch.equal(group.ids[0], group.ids[2])  # different prompts, different text
+
+
 def test_shared_prefix_equals_full_forward_and_unshared_grads(setup):
     """The system prompt run once per batch: hidden states as a plain forward of each prompt + completion, and, in
     float64 (in float32 rounding alone moves the embedding gradients by about 2 %), the same gradients as with

@@ -286,12 +286,12 @@ class VLM(nn.Module):
         generator: torch.Generator | None = None,
         stop_sequences: Sequence[Sequence[int]] = (),
     ) -> sampler.Completions:
-        """`group_size` completions per prompt; row p*G+g belongs to prompt p. Each prompt is prefilled once."""
+        """`group_size` completions per prompt; row p*G+g belongs to prompt p. Each prompt is prefilled once, and
+        the opening tokens they all share once for the batch (`_prompt_states`)."""
         with torch.no_grad():
-            embeds, valid = self._prompt_batch(ctx, list(range(len(ctx.input_ids))))
-            return sampler.generate(
-                self.language_model, embeds, valid, group_size, params, generator, self.cfg.pad_token_id, stop_sequences
-            )
+            hidden, kvs, valid = self._prompt_states(ctx, list(range(len(ctx.input_ids))))
+            return sampler.generate(self.language_model, hidden[:, -1], kvs, valid, group_size, params, generator,
+                                    self.cfg.pad_token_id, stop_sequences)
 
     def completion_hidden(
         self, ctx: VLMContext, prompt_index: torch.Tensor, completion_ids: torch.Tensor, completion_mask: torch.Tensor

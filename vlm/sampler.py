@@ -1,8 +1,8 @@
 """Batched autoregressive sampling over a preallocated KV cache, with GRPO-group prefix sharing.
 
-Each prompt is prefilled once; its cache rows are then copied into the G rows of its group (row p*G+g belongs to
-prompt p) and all rows decode together. Prompts are left-padded to one length L, so every row writes the same
-cache slot L+t at step t (one slice assignment per layer, no per-row scatter); RoPE positions and the key mask are
+Each prompt is prefilled once (the opening tokens all prompts share, once for the batch: `VLM._prompt_states`); its
+cache rows are then copied into the G rows of its group (row p*G+g belongs to prompt p) and all rows decode
+together. Prompts are padded to one length L of key slots, so every row writes the same cache slot L+t at step t (one slice assignment per layer, no per-row scatter); RoPE positions and the key mask are
 per row. The per-step Python work is a fixed number of tensor ops, independent of the batch size.
 
 `SamplingParams` / `Completions` have the same fields as `grpo_core.policy`'s (vlm does not import grpo_core);
@@ -176,7 +176,8 @@ def _stop_hits(out: torch.Tensor, t: int, stop_sequences: Sequence[torch.Tensor]
 @torch.no_grad()
 def generate(
     lm: Qwen2ForCausalLM,
-    embeds: torch.Tensor,
+    last_hidden: torch.Tensor,
+    kvs: Sequence[tuple[torch.Tensor, torch.Tensor]],
     valid: torch.Tensor,
     group_size: int,
     params: Any,
@@ -184,13 +185,14 @@ def generate(
     pad_id: int = 0,
     stop_sequences: Sequence[Sequence[int]] = (),
 ) -> Completions:
-    """Sample `group_size` completions for each of P left-padded prompts.
+    """Sample `group_size` completions for each of P prefilled prompts (`VLM._prompt_states` runs the prefill).
 
-    embeds [P, L, H]: prompt input embeddings (image features already spliced); valid [P, L] bool.
+    last_hidden [P, H]: the final hidden state at each prompt's last token; kvs: each layer's (k, v)
+    [P, Hkv, L, D] over the prompts' L key slots; valid [P, L] bool, which slots hold a real token.
     stop_sequences: multi-token stop strings as token ids (single tokens belong in params.stop_token_ids).
     """
     cfg = lm.cfg
-    n_prompts, length, _ = embeds.shape
+    n_prompts, length = valid.shape
     new = int(params.max_new_tokens)
     if new < 1:
         raise ValueError(f"max_new_tokens must be >= 1 (got {new})")
@@ -201,17 +203,16 @@ def generate(
             f"prompt of {longest} tokens + max_new_tokens {new} exceeds the context of "
             f"{cfg.max_position_embeddings} tokens"
         )
-    dev, g = embeds.device, group_size
+    dev, g = valid.device, group_size
     batch = n_prompts * g
 
-    # Prefill: one forward per distinct prompt, then copy each prompt's K/V into its G rows.
-    hidden, kvs = lm.model(embeds, left_padded_positions(valid), valid)
-    cache = StaticKV.empty(cfg, batch, length + new, dev, embeds.dtype)
+    # Each distinct prompt was prefilled once; copy its K/V into its G rows.
+    cache = StaticKV.empty(cfg, batch, length + new, dev, kvs[0][0].dtype)
     for layer, (k, v) in enumerate(kvs):
         cache.k[layer][:, :, :length] = k.repeat_interleave(g, dim=0)
         cache.v[layer][:, :, :length] = v.repeat_interleave(g, dim=0)
-    logits = lm.lm_head(hidden[:, -1]).repeat_interleave(g, dim=0)  # [B, V]
-    del kvs, hidden
+    logits = lm.lm_head(last_hidden).repeat_interleave(g, dim=0)  # [B, V]
+    del kvs, last_hidden
 
     key_valid = torch.ones(batch, length + new, dtype=torch.bool, device=dev)
     key_valid[:, :length] = valid.repeat_interleave(g, dim=0)
