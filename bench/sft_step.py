@@ -4,8 +4,9 @@ batch (`VLM.shared_prefix_min`, the default) against every prompt running them i
 Each case copies the shape of one step of the CPU demo (`configs/tiny-vision`, measured on its real prompts): the
 shared system turn, the mean prompt and completion lengths, the batch size, two 112 px images of 16 tokens each,
 the ViT frozen. Prompt and completion lengths vary by a few tokens around the mean, as real ones do. The two
-settings alternate step by step on one model, so machine noise falls on both; medians and their ratio are
-reported, and the last line is JSON.
+settings take turns step by step (`grpo_core.sft.sft_train`, one step per call) on one model and the same batch,
+so machine noise falls on both; medians of its own step times and their ratio are reported, and the last line is
+JSON.
 
     python -m bench.sft_step [--case all|stage1|probe|long] [--steps 12] [--threads 2] [--bf16]
 """
@@ -16,15 +17,11 @@ import argparse
 import json
 import platform
 import statistics
-import time
 
 import torch
 
 from grpo_core.config import SFTConfig
-from grpo_core.logprobs import completion_logprobs
-from grpo_core.losses import masked_sum
-from grpo_core.sft import pad_completions
-from grpo_core.train_common import autocast
+from grpo_core.sft import sft_train
 from vlm import VLM, VLMPrompt, preset
 
 IMG_ID, PAD_ID = 3, 0
@@ -53,41 +50,31 @@ def make_batch(model: VLM, case: str, g: torch.Generator) -> tuple[list[VLMPromp
     return prompts, comps
 
 
-def sft_step(model: VLM, prompts, comps, opt, bf16: bool) -> float:
-    """One SFT step as grpo_core.sft runs it (prepare, one micro-batch, token-mean NLL, AdamW); seconds."""
-    t0 = time.perf_counter()
-    dev = model.output_embedding().device
-    ids, mask = pad_completions(comps, PAD_ID, dev)
-    with torch.no_grad(), autocast(dev, bf16):
-        ctx = model.prepare(prompts)
-    with autocast(dev, bf16):
-        hidden = model.completion_hidden(ctx, torch.arange(len(prompts)), ids, mask)
-        logp, _ = completion_logprobs(hidden, model.output_embedding(), ids, mask, 1.0, SFTConfig().logprob_chunk)
-        loss = -masked_sum(logp, mask) / mask.sum()
-    loss.backward()
-    opt.step()
-    opt.zero_grad(set_to_none=True)
-    return time.perf_counter() - t0
-
-
 def run_case(case: str, steps: int, bf16: bool) -> dict:
+    """One `grpo_core.sft.sft_train` step per call on one model, the two settings taking turns on the same batch
+    (the call's seed picks it from a pool of four); the first turn warms up and is not counted. The time is
+    sft_train's own `perf/step_s`."""
     torch.manual_seed(0)
     cfg = preset("tiny")
     cfg.img_context_token_id, cfg.pad_token_id = IMG_ID, PAD_ID
-    model = VLM(cfg).init_weights().train()
+    model = VLM(cfg).init_weights()
     model.vision_model.requires_grad_(False)
     model.mlp1.requires_grad_(False)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     g = torch.Generator().manual_seed(1)
+    examples = []
+    for _ in range(4):
+        examples += list(zip(*make_batch(model, case, g)))
+    batch = CASES[case][3]
     default = model.shared_prefix_min
     times: dict[str, list[float]] = {"shared": [], "unshared": []}
-    for step in range(steps + 1):  # step 0 warms up both settings
-        prompts, comps = make_batch(model, case, g)
+    for turn in range(steps + 1):
+        train = SFTConfig(steps=1, batch_size=batch, micro_batch_size=batch, lr=1e-4, warmup_steps=0, bf16=bf16,
+                          progress=False, seed=turn)
         for name, k in (("shared", default), ("unshared", 0)):
             model.shared_prefix_min = k
-            dt = sft_step(model, prompts, comps, opt, bf16)
-            if step:
-                times[name].append(dt)
+            (row,) = sft_train(model, examples, train, pad_id=PAD_ID)
+            if turn:
+                times[name].append(row["perf/step_s"])
     model.shared_prefix_min = default
     shared, unshared = statistics.median(times["shared"]), statistics.median(times["unshared"])
     return {"case": case, "shape": dict(zip(("shared_tokens", "prompt", "completion", "batch"), CASES[case])),

@@ -1,5 +1,5 @@
-"""bench.sft_step times what it says: its batches open with exactly the case's shared tokens, and one step of each
-setting trains the same (the bench is run by `make bench`, not here)."""
+"""bench.sft_step times what it says: its batches open with exactly the case's shared tokens, and one SFT step of
+each setting trains the same (the bench itself is run by `make bench`, not here)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import copy
 
 import torch
 
-from bench.sft_step import CASES, IMG_ID, PAD_ID, make_batch, sft_step
+from bench.sft_step import CASES, IMG_ID, PAD_ID, make_batch
+from grpo_core.config import SFTConfig
+from grpo_core.sft import sft_train
 from vlm import VLM, preset
 
 
@@ -32,12 +34,14 @@ def test_batches_share_the_cases_opening_tokens():
 def test_one_step_of_each_setting_moves_the_weights_alike():
     model = _micro()
     prompts, comps = make_batch(model, "probe", torch.Generator().manual_seed(2))
+    cfg = SFTConfig(steps=1, batch_size=len(prompts), micro_batch_size=len(prompts), lr=1e-2, warmup_steps=0,
+                    progress=False)
     after = []
     for k in (8, 0):
         m = copy.deepcopy(model)
         m.shared_prefix_min = k
-        opt = torch.optim.SGD(m.parameters(), lr=0.1)
-        assert sft_step(m, prompts, comps, opt, bf16=False) > 0
+        (row,) = sft_train(m, list(zip(prompts, comps)), cfg, pad_id=PAD_ID)
+        assert row["perf/step_s"] > 0
         after.append(m.language_model.model.layers[0].mlp.up_proj.weight.detach())
     before = model.language_model.model.layers[0].mlp.up_proj.weight.detach()
     assert (after[0] - before).abs().max() > 1e-4  # the step trained
