@@ -193,6 +193,7 @@ class Pipeline:
 
     def train_grpo(self) -> None:
         self._train("grpo", "grpo", "grpo.toml", [f"data.train={self.data_dir / 'train.jsonl'}",
+                                                 f"data.val={self.data_dir / 'val.jsonl'}",
                                                  f"model.init={self.model('cot_mix')}"])
 
     def models(self) -> list[str]:

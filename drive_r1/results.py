@@ -61,6 +61,27 @@ def fit_table(train: list, samples: list) -> list[str]:
             "| linear planner reading | L2 1s | L2 2s | L2 3s | L2 Avg | Col Avg |", "|---|---|---|---|---|---|", *rows]
 
 
+HELD_OUT = (("eval/reward_total", "reward (the run's terms)", 3), ("eval/paper_reward_total", "reward (T+F+R+M)", 3),
+            ("eval/l2_avg", "L2 Avg (m)", 2), ("eval/collision_avg", "Col Avg (%)", 2))
+
+
+def held_out_lines(path: Path) -> list[str]:
+    """The GRPO run's held-out check (`train.eval_every`), one column per check; nothing when it did not run."""
+    if not path.is_file():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    if not rows:
+        return []
+    head = "| GRPO held-out check, step | " + " | ".join(str(r["step"]) for r in rows) + " |"
+    n = f"the first {int(rows[0]['eval/n'])}" if "eval/n" in rows[0] else "the same"
+    lines = ["", f"The GRPO run's held-out check: greedy plans for {n} val samples before its first step and every "
+                 "`train.eval_every` steps (`grpo/train/eval.jsonl`).", "", head, "|" + "---|" * (len(rows) + 1)]
+    for key, name, digits in HELD_OUT:
+        if key in rows[0]:
+            lines.append(f"| {name} | " + " | ".join(_f(r.get(key), digits) for r in rows) + " |")
+    return lines
+
+
 def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = None, train: Path | None = None) -> str:
     samples = read_samples(val)
     if limit:
@@ -79,6 +100,7 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
         lines.append(_row(name, scores[variant], other))
     if train is not None and train.is_file():
         lines += fit_table(read_samples(train), samples)
+    lines += held_out_lines(runs / "grpo" / "train" / "eval.jsonl")
     qa = runs / "eval" / "stage1_qa.json"
     if qa.is_file():
         q = json.loads(qa.read_text())

@@ -85,30 +85,60 @@ def draw_sample(sample, pred: str | list | None, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_curves(metrics_path: str | Path, path: Path) -> list[str]:
-    """Reward (total and per component) and KL against step from a GRPO metrics JSONL. Returns the keys drawn."""
-    plt = _plt()
-    rows = [json.loads(line) for line in Path(metrics_path).read_text().splitlines() if line.strip()]
+def _rows(path: str | Path) -> list[dict]:
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
     rows = [r for r in rows if "step" in r]
     if not rows:
-        raise ValueError(f"{metrics_path}: no metric rows with a 'step' key")
+        raise ValueError(f"{path}: no metric rows with a 'step' key")
+    return rows
+
+
+EVAL_REWARDS = ("eval/reward_total", "eval/paper_reward_total")
+
+
+def plot_curves(metrics_path: str | Path, path: Path) -> list[str]:
+    """Reward (total and per component) and KL against step from a GRPO metrics JSONL, and the held-out check
+    (reward and L2 Avg) from the `eval.jsonl` beside it when there is one. Returns the keys drawn."""
+    plt = _plt()
+    rows = _rows(metrics_path)
+    eval_path = Path(metrics_path).with_name("eval.jsonl")
+    evals = _rows(eval_path) if eval_path.is_file() else []
     reward_keys = sorted(k for k in rows[0] if k.startswith("reward/") and k.endswith("mean"))
     kl_keys = [k for k in rows[0] if k.split("/")[-1] in ("kl", "kl_mean")]
-    fig, (ax_r, ax_k) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 3 if evals else 2, figsize=(16 if evals else 11, 4))
+    ax_r, ax_k = axes[0], axes[1]
     steps = [r["step"] for r in rows]
     for k in reward_keys:
         ax_r.plot(steps, [r.get(k, float("nan")) for r in rows], label=k, lw=2 if "total" in k else 1)
     ax_r.set_xlabel("step")
-    ax_r.set_title("reward")
+    ax_r.set_title("reward (each step's own training prompts)")
     ax_r.legend(fontsize=7)
     for k in kl_keys:
         ax_k.plot(steps, [r.get(k, float("nan")) for r in rows], label=k)
     ax_k.set_xlabel("step")
     ax_k.set_title("KL to reference (k3)")
+    drawn = reward_keys + kl_keys
+    if evals:
+        ax_e = axes[2]
+        e_steps = [r["step"] for r in evals]
+        for k in (k for k in EVAL_REWARDS if k in evals[0]):
+            ax_e.plot(e_steps, [r.get(k, float("nan")) for r in evals], "o-", label=k)
+            drawn.append(k)
+        ax_e.set_xlabel("step")
+        ax_e.set_ylabel("reward")
+        ax_e.set_title(f"held-out check ({eval_path.name})")
+        if "eval/l2_avg" in evals[0]:
+            ax_l = ax_e.twinx()
+            ax_l.plot(e_steps, [r.get("eval/l2_avg", float("nan")) for r in evals], "s--", color="grey",
+                      label="eval/l2_avg (m, right)")
+            ax_l.set_ylabel("L2 Avg (m)")
+            ax_l.legend(fontsize=7, loc="lower right")
+            drawn.append("eval/l2_avg")
+        ax_e.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
-    return reward_keys + kl_keys
+    return drawn
 
 
 def _save(fig, path: Path) -> None:
@@ -122,7 +152,8 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="drive-r1 viz", description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", required=True, help="planning samples JSONL (the val set)")
     ap.add_argument("--predictions", help="predictions JSONL ({id, text} or {id, trajectory} lines)")
-    ap.add_argument("--metrics", help="a GRPO run's metrics.jsonl: also plot reward and KL curves")
+    ap.add_argument("--metrics", help="a GRPO run's metrics.jsonl: also plot reward and KL curves, and the held-out check "
+                    "from the eval.jsonl beside it")
     ap.add_argument("--out", required=True, help="output directory for the PNGs")
     ap.add_argument("--n", type=int, default=4, help="number of samples to draw (default 4)")
     args = ap.parse_args(argv)

@@ -71,6 +71,10 @@ class GRPOConfig(TrainConfig):
     drop_zero_std_groups: bool = False  # remove groups with all-equal rewards before the train passes
     mask_truncated: bool = False  # completions that hit max_new_tokens get no loss (still counted, as TRL)
     ref_sync_every: int = 0  # copy the policy into the reference every K steps; 0 = never
+    # Score the policy on held-out prompts before the first step, every K steps and after the last (grpo_train's
+    # eval_fn), logged to OUT_DIR/eval.jsonl. The training reward is measured on a new batch each step, so it mixes
+    # what the policy learned with which prompts came up; this is the same prompts every time. 0 = never.
+    eval_every: int = 0  # held-out check every K steps (and at the start and end); 0 = off
 
     @property
     def eps_high(self) -> float:
@@ -81,6 +85,8 @@ class GRPOConfig(TrainConfig):
         for name in ("prompts_per_step", "mu", "max_new_tokens"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config key {name!r} must be >= 1, got {getattr(self, name)}")
+        if self.eval_every < 0:
+            raise ValueError(f"config key 'eval_every' must be >= 0, got {self.eval_every}")
         if self.group_size < 2:
             raise ValueError(f"config key 'group_size' must be >= 2, got {self.group_size}")
         if self.loss_type not in LOSS_TYPES:

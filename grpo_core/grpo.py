@@ -19,7 +19,7 @@ import torch
 from grpo_core.config import GRPOConfig
 from grpo_core.dist import DistEnv, init_distributed, reduce_sums, shard_range
 from grpo_core.losses import aggregate_loss, grpo_token_loss, loss_denominator, masked_sum
-from grpo_core.metrics import Sums, mean_std, ratio
+from grpo_core.metrics import MetricsLogger, Sums, mean_std, ratio
 from grpo_core.rollout import RewardFn, RolloutBatch, policy_logprobs, rollout
 from grpo_core.train_common import (
     advance_schedule,
@@ -140,6 +140,7 @@ def grpo_train(
     ref_policy: Any | None = None,
     grammar: Any = None,
     kl_weight_fn: Any = None,
+    eval_fn: Any = None,
 ) -> list[dict[str, float]]:
     """Train `policy` (a grpo_core.policy.Policy nn.Module, already on its device) with GRPO.
 
@@ -151,6 +152,10 @@ def grpo_train(
     reference log-probs, the ratio and the KL are all those of the masked policies. None: the plain policy.
     kl_weight_fn(ids [B, Tc], gen_mask [B, Tc]) -> [B, Tc] float: a per-token weight on the KL term (beta * w * k3),
     computed once per rollout. drive-r1 weighs up the token that chooses the CoT mode. None: 1 everywhere.
+    eval_fn(policy) -> {name: float}: a held-out check, run under no_grad in eval mode (and the step's autocast)
+    before the first step, every `cfg.eval_every` steps and after the last; it must return the same values on every
+    rank (reduce inside it). Its records go to OUT_DIR/eval.jsonl with the step and `perf/eval_s`. Off when
+    `cfg.eval_every` is 0 or eval_fn is None.
     Returns the per-step metrics (reduced over ranks; identical on every rank).
     """
     cfg.validate()
@@ -171,6 +176,12 @@ def grpo_train(
     lo, hi = shard_range(cfg.prompts_per_step, env)
     history: list[dict[str, float]] = []
     reward_names: list[str] | None = None
+    eval_log = None
+    if cfg.eval_every and eval_fn is not None:
+        eval_log = MetricsLogger(env, cfg.out_dir, cfg.steps, run.step, progress=False, name="eval.jsonl")
+        eval_log.truncate_after(run.step)  # a resumed run re-runs nothing it logged before its checkpoint
+        if run.step == 0:
+            _held_out(policy, eval_fn, eval_log, 0, cfg, device)
 
     while run.step < cfg.steps:
         t0 = _sync(device)
@@ -232,6 +243,21 @@ def grpo_train(
         run.cursor += cfg.prompts_per_step
         run.logger.log(run.step, metrics)
         history.append(metrics)
+        if eval_log is not None and (run.step % cfg.eval_every == 0 or run.step == cfg.steps):
+            _held_out(policy, eval_fn, eval_log, run.step, cfg, device)  # before the save: a checkpoint implies it
         maybe_save(run, policy, optimizer, scheduler, ref)
     run.logger.close()
     return history
+
+
+def _held_out(policy: Any, eval_fn: Any, log: MetricsLogger, step: int, cfg: GRPOConfig, device) -> dict[str, float]:
+    """Run `eval_fn` on the policy as it is after `step` steps and log its record."""
+    t0 = _sync(device)
+    was_training = policy.training
+    policy.eval()
+    with torch.no_grad(), autocast(device, cfg.bf16):
+        record = {k: float(v) for k, v in eval_fn(policy).items()}
+    policy.train(was_training)
+    record["perf/eval_s"] = _sync(device) - t0
+    log.log(step, record)
+    return record

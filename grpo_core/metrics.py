@@ -53,7 +53,7 @@ def ratio(reduced: dict[str, float], num: str, den: str) -> float:
 
 
 class MetricsLogger:
-    """Appends one JSON object per step to `RUN/metrics.jsonl` on rank 0; shows a tqdm bar there.
+    """Appends one JSON object per step to `RUN/metrics.jsonl` (or `RUN/<name>`) on rank 0; shows a tqdm bar there.
 
     On resume, `truncate_after(step)` drops lines past the checkpoint's step (a run killed after logging but
     before saving), so the file reads as if the run had never stopped.
@@ -61,9 +61,10 @@ class MetricsLogger:
 
     BAR_KEYS = ("reward/total_mean", "train/loss", "train/kl", "completion/length_mean")
 
-    def __init__(self, env: DistEnv, run_dir: str, total_steps: int, start_step: int = 0, progress: bool = True):
+    def __init__(self, env: DistEnv, run_dir: str, total_steps: int, start_step: int = 0, progress: bool = True,
+                 name: str = "metrics.jsonl"):
         self.active = env.is_main
-        self.path = Path(run_dir) / "metrics.jsonl" if (run_dir and self.active) else None
+        self.path = Path(run_dir) / name if (run_dir and self.active) else None
         self.bar = None
         if self.active and progress:
             from tqdm import tqdm

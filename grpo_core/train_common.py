@@ -215,7 +215,7 @@ class Run:
         }
 
 
-_RESUME_FREE = {"steps", "out_dir", "resume", "progress", "save_every", "keep_last"}  # may change on resume
+_RESUME_FREE = {"steps", "out_dir", "resume", "progress", "save_every", "keep_last", "eval_every"}  # may change on resume
 
 
 def start_run(

@@ -167,3 +167,35 @@ def test_strata_metrics_count_lone_rows_and_mixed_groups():
     m = grpo_train(ToyPolicy(), PROMPTS, fn, _cfg(steps=1), env=DistEnv())[0]
     assert m["reward/strata_alone_frac"] == 0.5
     assert m["reward/strata_mixed_frac"] == 1.0
+
+
+def test_held_out_check_runs_at_start_every_k_steps_and_at_the_end(tmp_path):
+    """`eval_every` + eval_fn: records at steps 0, K, 2K, ... and the last, each from the policy as it was then, in
+    eval mode without grad; here the held-out greedy reward rises as the policy learns the toy task."""
+    from vlm.sampler import SamplingParams
+
+    held_out = [[1, i, 30 - i] for i in range(11, 15)]  # prompts the loop never trains on
+    seen = []
+
+    def eval_fn(policy):
+        seen.append((policy.training, torch.is_grad_enabled()))
+        comp = policy.generate(policy.prepare(held_out), 1, SamplingParams(max_new_tokens=6, greedy=True))
+        r, _ = even_share(held_out, comp, 1)
+        return {"eval/even": r.mean()}
+
+    torch.manual_seed(0)
+    cfg = _cfg(steps=8, lr=2e-2, beta=0.0, mu=2, out_dir=str(tmp_path), eval_every=3)
+    hist = grpo_train(ToyPolicy(), PROMPTS, even_share, cfg, env=DistEnv(), eval_fn=eval_fn)
+    rows = [json.loads(ln) for ln in (tmp_path / "eval.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 3, 6, 8]
+    assert all(set(r) == {"step", "eval/even", "perf/eval_s"} for r in rows)
+    assert seen == [(False, False)] * 4
+    assert rows[-1]["eval/even"] > rows[0]["eval/even"] + 0.15, rows
+    assert len(hist) == 8 and not any(k.startswith("eval/") for m in hist for k in m)  # training records stay apart
+    # off without an eval_fn, or with eval_every = 0
+    grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(out_dir=str(tmp_path / "b"), eval_every=1), env=DistEnv())
+    grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(out_dir=str(tmp_path / "c")), env=DistEnv(), eval_fn=eval_fn)
+    assert not (tmp_path / "b" / "eval.jsonl").exists() and not (tmp_path / "c" / "eval.jsonl").exists()
+    assert len(seen) == 4
+    with pytest.raises(ValueError, match="eval_every"):
+        from_dict(GRPOConfig, {"eval_every": -1})

@@ -141,7 +141,8 @@ def _grpo(world, out, nproc):
     args = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={out}",
             "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
             "--set", "train.steps=2", "--set", "train.progress=false", "--set", "train.max_new_tokens=12",
-            "--set", "stratify_cot_mode=true", "--set", "mode_kl_weight=30"]
+            "--set", "stratify_cot_mode=true", "--set", "mode_kl_weight=30",
+            "--set", f"data.val={world / 'val.jsonl'}", "--set", "train.eval_every=1"]
     if nproc == 1:
         cmd = [sys.executable, "-m", "drive_r1.cli", *args]
     else:
@@ -149,20 +150,36 @@ def _grpo(world, out, nproc):
                "-m", "drive_r1.cli", *args]
     proc = subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    return [json.loads(line) for line in (out / "train" / "metrics.jsonl").read_text().splitlines()]
+    read = lambda name: [json.loads(line) for line in (out / "train" / name).read_text().splitlines()]  # noqa: E731
+    return read("metrics.jsonl"), read("eval.jsonl")
 
 
 def test_grpo_under_torchrun_same_metrics_structure(world, tmp_path):
-    single = _grpo(world, tmp_path / "one", 1)
-    double = _grpo(world, tmp_path / "two", 2)
+    """The same metrics and held-out records under torchrun; before the first step both runs hold the same model,
+    so their held-out checks (each rank decodes a shard, then all gather) score exactly the same."""
+    single, single_eval = _grpo(world, tmp_path / "one", 1)
+    double, double_eval = _grpo(world, tmp_path / "two", 2)
     assert len(single) == len(double) == 2
     assert [sorted(r) for r in single] == [sorted(r) for r in double]
     assert all("reward/strata_mixed_frac" in r for r in single + double)  # stratify_cot_mode reached the engine
+    assert [r["step"] for r in single_eval] == [r["step"] for r in double_eval] == [0, 1, 2]
+    assert [sorted(r) for r in single_eval] == [sorted(r) for r in double_eval]
+    keys = {"eval/l2_avg", "eval/collision_avg", "eval/parse_failures", "eval/reward_total", "eval/reward_format",
+            "eval/paper_reward_total", "perf/eval_s"}
+    assert keys <= set(single_eval[0]), sorted(single_eval[0])
+    drop_perf = lambda r: {k: v for k, v in r.items() if not k.startswith("perf/")}  # noqa: E731
+    assert drop_perf(single_eval[0]) == drop_perf(double_eval[0])
     for run in ("one", "two"):  # the mode token's KL weight is part of the resolved config the run saved
         assert "mode_kl_weight = 30.0" in (tmp_path / run / "config.toml").read_text()
     # Both runs saw the same global batch (prompts_per_step rows split over the ranks).
     assert [r["train/seqs"] for r in single] == [r["train/seqs"] for r in double]
     assert (tmp_path / "two" / "model" / "model.safetensors").is_file()
+
+
+def test_grpo_held_out_check_without_val_data_is_a_one_line_error(world, tmp_path):
+    one_line_error(cli("train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
+                       "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
+                       "--set", "train.eval_every=5"), "data.val")
 
 
 def test_eval_under_torchrun_equals_single_process(world, tmp_path):

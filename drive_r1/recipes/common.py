@@ -24,6 +24,7 @@ from data.text import (
     format_user_prompt,
 )
 from drive_r1.config import ConfigError, load_config
+from grpo_core.policy import Completions
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
 from vlm.grammar import TokenGrammar, trajectory_grammar
 from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE, TRAJ_OPEN
@@ -48,7 +49,7 @@ class ModelSection:
 @dataclass
 class DataSection:
     train: str = ""  # planning samples JSONL to train on
-    val: str = ""  # planning samples JSONL to evaluate on (eval recipe, and the GRPO run's end-of-run check)
+    val: str = ""  # planning samples JSONL to evaluate on (stage 0's val accuracy; GRPO's train.eval_every check)
     limit: int = 0  # use only the first N samples of `train` (0 = all)
 
 
@@ -121,6 +122,13 @@ def plan_prompt(
                          cv_plan=model.cfg.cv_plan_prompt)
     ids = encode_prompt(tok, msgs, model.cfg.image_tokens_per_image)
     return DrivePrompt(ids, pix, sample)
+
+
+def decode_completions(tok: Tokenizer, c: Completions) -> list[str]:
+    """Each row's generated tokens as text, special tokens kept (the tags are what the format reward reads)."""
+    ids = c.ids.tolist()
+    lengths = c.lengths.tolist()
+    return tok.decode_batch([row[:n] for row, n in zip(ids, lengths)], skip_special_tokens=False)
 
 
 def completion_ids(tok: Tokenizer, text: str) -> list[int]:
@@ -271,7 +279,8 @@ def tokenizer_grammar(tok: Tokenizer, decimals: int = WAYPOINT_DECIMALS) -> Toke
 
 
 __all__ = [
-    "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "finish_run",
+    "DataSection", "DrivePrompt", "ImageStore", "ModelSection", "build_or_load", "completion_ids", "decode_completions",
+    "finish_run",
     "plan_prompt", "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids",
     "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar", "check_text_format",
 ]

@@ -25,6 +25,7 @@ from data.text import TRAJ_OPEN, format_target
 from drive_r1.recipes.common import (
     IMAGE_MODES,
     ImageStore,
+    decode_completions,
     image_size_of,
     model_and_samples,
     plan_prompt,
@@ -33,7 +34,6 @@ from drive_r1.recipes.common import (
     tokenizer_grammar,
     write_json,
 )
-from drive_r1.recipes.grpo import decode_completions
 from grpo_core.dist import DistEnv, barrier, init_distributed, shutdown
 from grpo_core.train_common import autocast
 from rewards import RewardConfig, reference_decisions
@@ -77,6 +77,7 @@ def generate_predictions(
     numbers: str = "argmax",
     given_cot: str | None = None,
     constrain: bool = False,
+    progress: bool = True,
 ) -> list[dict]:
     """Greedy completions as [{id, text}] in sample order. Under torchrun each rank generates a shard.
 
@@ -112,7 +113,7 @@ def generate_predictions(
                             number_values=tok.number_values() if numbers == "median" else None, grammar=grammar)
     out: dict[int, str] = {}
     model.eval()
-    bar = tqdm(total=len(mine), desc=desc, unit="sample", disable=rank != 0, leave=False)
+    bar = tqdm(total=len(mine), desc=desc, unit="sample", disable=rank != 0 or not progress, leave=False)
     with torch.no_grad(), autocast(device, bf16):
         for lo in range(0, len(mine), batch_size):
             idx = mine[lo : lo + batch_size]

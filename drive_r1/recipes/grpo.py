@@ -5,7 +5,7 @@ penalty (R) and meta-action (M), each switchable and weighted under `[rewards]`,
 (T&F, +R, +M) are configs. `[train]` holds the engine's settings (grpo_core.config.GRPOConfig); the defaults are
 the paper's: G = 6, beta = 0.04, epsilon = 0.2, temperature 0.9, loss_type grpo.
 
-Writes OUT/model, OUT/config.toml and OUT/train/metrics.jsonl. Runs unchanged under `torchrun --nproc_per_node N`.
+Writes OUT/model, OUT/config.toml and OUT/train/metrics.jsonl (and OUT/train/eval.jsonl with `train.eval_every`). Runs unchanged under `torchrun --nproc_per_node N`.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from drive_r1.recipes.common import (
     ImageStore,
     ModelSection,
     build_or_load,
+    decode_completions,
     finish_run,
     image_size_of,
     parse_recipe_args,
@@ -34,11 +35,13 @@ from drive_r1.recipes.common import (
     stop_token_ids,
     tokenizer_grammar,
 )
+from drive_r1.recipes.evaluate import generate_predictions
 from grpo_core.config import GRPOConfig
 from grpo_core.dist import init_distributed
 from grpo_core.grpo import grpo_train
 from grpo_core.policy import Completions
 from rewards import RewardConfig, compute_rewards
+from rewards.cli import score_predictions
 from rewards.parse import Parsed, parse_many
 from vlm import Tokenizer
 
@@ -60,18 +63,15 @@ class GRPORecipe:
     # the long mode's log-odds still fell on every val scene (README, "The branch token"); a weight of 30 cut the
     # fall to a third in one draw.
     mode_kl_weight: float = 1.0  # beta times this on the mode token's KL; 1 = the plain KL everywhere
+    # The held-out check (`train.eval_every` > 0): greedy plans for the first `eval_limit` samples of `data.val`,
+    # decoded as the policy is trained (the grammar with constrain_trajectory), scored with this run's rewards, the
+    # paper's four and L2 / collision (ST-P3), into OUT/train/eval.jsonl.
+    eval_limit: int = 100  # samples of data.val in each held-out check (0 = all)
     model: ModelSection = field(default_factory=ModelSection)  # model.init: the stage-2 SFT checkpoint
     data: DataSection = field(default_factory=DataSection)  # data.train: the prompts (planning samples)
     rewards: RewardConfig = field(default_factory=RewardConfig)  # T / F / R / M (+ optional C) switches and weights
     train: GRPOConfig = field(default_factory=lambda: GRPOConfig(lr=1e-5, steps=50, prompts_per_step=16),
                               metadata={"help": "the GRPO engine (grpo_core.config.GRPOConfig)"})
-
-
-def decode_completions(tok: Tokenizer, c: Completions) -> list[str]:
-    """Each row's generated tokens as text, special tokens kept (the tags are what the format reward reads)."""
-    ids = c.ids.tolist()
-    lengths = c.lengths.tolist()
-    return tok.decode_batch([row[:n] for row, n in zip(ids, lengths)], skip_special_tokens=False)
 
 
 def cot_mode_strata(parsed: Sequence[Parsed]) -> np.ndarray:
@@ -111,6 +111,29 @@ def make_reward_fn(tok: Tokenizer, cfg: RewardConfig, stratify_cot_mode: bool = 
     return reward_fn
 
 
+def make_eval_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env):
+    """The held-out check for `grpo_train(eval_fn=...)`: every rank generates a shard of `samples` greedily and
+    gathers the rest, so the scores are the same on every rank. Keys: eval/n (samples), eval/l2_avg, eval/collision_avg (%),
+    eval/parse_failures, eval/reward_<component> and eval/reward_total (this run's rewards), eval/paper_reward_total
+    (T + F + R + M at weight 1, the results table's reward column)."""
+    paper = RewardConfig(require_think=recipe.rewards.require_think)
+    batch = recipe.train.prompts_per_step * recipe.train.group_size  # a rollout's rows: its memory fits
+
+    def eval_fn(policy) -> dict[str, float]:
+        preds = generate_predictions(policy, tok, samples, recipe.cot, batch_size=batch,
+                                     max_new_tokens=recipe.train.max_new_tokens, env=env, desc="held-out check",
+                                     constrain=recipe.constrain_trajectory, progress=recipe.train.progress)
+        texts = [(p["id"], p["text"]) for p in preds]
+        ours = score_predictions(samples, texts, reward_config=recipe.rewards)
+        out = {"eval/n": len(samples), "eval/l2_avg": ours["l2"]["avg"], "eval/collision_avg": ours["collision"]["avg"],
+               "eval/parse_failures": ours["parse_failures"]}
+        out.update({f"eval/reward_{k}": v for k, v in ours["rewards"].items()})
+        out["eval/paper_reward_total"] = score_predictions(samples, texts, reward_config=paper)["rewards"]["total"]
+        return {k: float("nan") if v is None else v for k, v in out.items()}
+
+    return eval_fn
+
+
 def run(recipe: GRPORecipe) -> list[dict]:
     require(recipe.out, "out")
     if not recipe.model.init:
@@ -136,7 +159,14 @@ def run(recipe: GRPORecipe) -> list[dict]:
                               "(train.beta > 0)")
         ids, w = mode_token_ids(tok), recipe.mode_kl_weight
         kl_weight_fn = lambda c_ids, c_mask: mode_kl_weights(c_ids, c_mask, ids, w)  # noqa: E731
-    history = grpo_train(model, prompts, reward_fn, recipe.train, env, grammar=grammar, kl_weight_fn=kl_weight_fn)
+    eval_fn = None
+    if recipe.eval_limit < 0:
+        raise ConfigError(f"config key 'eval_limit' must be >= 0, got {recipe.eval_limit}")
+    if recipe.train.eval_every:
+        val = read_samples(require(recipe.data.val, "data.val"), check_images=True)
+        eval_fn = make_eval_fn(tok, val[: recipe.eval_limit] if recipe.eval_limit else val, recipe, env)
+    history = grpo_train(model, prompts, reward_fn, recipe.train, env, grammar=grammar, kl_weight_fn=kl_weight_fn,
+                         eval_fn=eval_fn)
     finish_run(env, model, tok, recipe.out, to_toml(recipe))
     return history
 

@@ -27,6 +27,7 @@ from drive_r1.recipes.common import (
     DrivePrompt,
     ImageStore,
     completion_ids,
+    decode_completions,
     image_size_of,
     model_and_samples,
     qa_answer_text,
@@ -34,7 +35,6 @@ from drive_r1.recipes.common import (
     split_qa_answers,
     write_json,
 )
-from drive_r1.recipes.grpo import decode_completions
 from grpo_core.rollout import policy_logprobs
 from grpo_core.sft import pad_completions
 from vlm import SamplingParams, encode_prompt, load_pretrained
