@@ -179,7 +179,9 @@ def grpo_train(
     eval_log = None
     if cfg.eval_every and eval_fn is not None:
         eval_log = MetricsLogger(env, cfg.out_dir, cfg.steps, run.step, progress=False, name="eval.jsonl")
-        eval_log.truncate_after(run.step)  # a resumed run re-runs nothing it logged before its checkpoint
+        # A resumed run keeps the records up to its checkpoint (each was written before that step's save); a run
+        # from step 0 starts the file afresh, as metrics.jsonl does.
+        eval_log.truncate_after(run.step if run.step else -1)
         if run.step == 0:
             _held_out(policy, eval_fn, eval_log, 0, cfg, device)
 

@@ -199,3 +199,26 @@ def test_held_out_check_runs_at_start_every_k_steps_and_at_the_end(tmp_path):
     assert len(seen) == 4
     with pytest.raises(ValueError, match="eval_every"):
         from_dict(GRPOConfig, {"eval_every": -1})
+
+
+def test_held_out_records_survive_a_resume_once_each(tmp_path):
+    """A run resumed from its step-4 checkpoint keeps the checks of steps 0, 2, 4 and adds 6; a run started again
+    from step 0 in the same directory (resume = false) starts the file afresh instead of repeating step 0."""
+    calls = []
+
+    def eval_fn(policy):
+        calls.append(1)
+        return {"eval/w": policy.head.weight.sum()}
+
+    def run(steps, out, save_every, resume=True):
+        torch.manual_seed(0)
+        cfg = _cfg(steps=steps, out_dir=str(out), eval_every=2, save_every=save_every, resume=resume)
+        grpo_train(ToyPolicy(), PROMPTS, even_share, cfg, env=DistEnv(), eval_fn=eval_fn)
+        return [json.loads(ln) for ln in (out / "eval.jsonl").read_text().splitlines()]
+
+    first = run(4, tmp_path / "a", 2)
+    resumed = run(6, tmp_path / "a", 2)
+    assert [r["step"] for r in first] == [0, 2, 4] and [r["step"] for r in resumed] == [0, 2, 4, 6]
+    assert resumed[:3] == first and len(calls) == 4  # the resumed run checked only step 6
+    again = run(2, tmp_path / "b", 0)
+    assert [r["step"] for r in run(2, tmp_path / "b", 0, resume=False)] == [r["step"] for r in again] == [0, 2]
