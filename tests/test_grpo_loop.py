@@ -185,7 +185,13 @@ def test_held_out_check_runs_at_start_every_k_steps_and_at_the_end(tmp_path):
 
     torch.manual_seed(0)
     cfg = _cfg(steps=8, lr=2e-2, beta=0.0, mu=2, out_dir=str(tmp_path), eval_every=3)
-    hist = grpo_train(ToyPolicy(), PROMPTS, even_share, cfg, env=DistEnv(), eval_fn=eval_fn)
+    checked = ToyPolicy()
+    hist = grpo_train(checked, PROMPTS, even_share, cfg, env=DistEnv(), eval_fn=eval_fn)
+    torch.manual_seed(0)
+    plain = ToyPolicy()
+    grpo_train(plain, PROMPTS, even_share, _cfg(steps=8, lr=2e-2, beta=0.0, mu=2), env=DistEnv())
+    for a, b in zip(checked.parameters(), plain.parameters()):  # the check changes nothing the run learns
+        assert torch.equal(a, b)
     rows = [json.loads(ln) for ln in (tmp_path / "eval.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [0, 3, 6, 8]
     assert all(set(r) == {"step", "eval/even", "perf/eval_s"} for r in rows)
