@@ -2,7 +2,8 @@
 
 Each sample picture shows the first camera image beside a bird's-eye plot (history, GT future, prediction, agent
 boxes now and along their futures) and the model's reasoning text. With `--metrics RUN/metrics.jsonl` it also
-plots the reward and KL curves of a GRPO run. matplotlib comes from the `plot` extra.
+plots the reward and KL curves of a GRPO run, and its held-out check when the run wrote `RUN/eval.jsonl`.
+matplotlib comes from the `plot` extra.
 """
 
 from __future__ import annotations
@@ -152,8 +153,8 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="drive-r1 viz", description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", required=True, help="planning samples JSONL (the val set)")
     ap.add_argument("--predictions", help="predictions JSONL ({id, text} or {id, trajectory} lines)")
-    ap.add_argument("--metrics", help="a GRPO run's metrics.jsonl: also plot reward and KL curves, and the held-out check "
-                    "from the eval.jsonl beside it")
+    ap.add_argument("--metrics", help="a GRPO run's metrics.jsonl: also plot reward and KL curves, and the held-out "
+                    "check from the eval.jsonl beside it")
     ap.add_argument("--out", required=True, help="output directory for the PNGs")
     ap.add_argument("--n", type=int, default=4, help="number of samples to draw (default 4)")
     args = ap.parse_args(argv)

@@ -5,7 +5,8 @@ penalty (R) and meta-action (M), each switchable and weighted under `[rewards]`,
 (T&F, +R, +M) are configs. `[train]` holds the engine's settings (grpo_core.config.GRPOConfig); the defaults are
 the paper's: G = 6, beta = 0.04, epsilon = 0.2, temperature 0.9, loss_type grpo.
 
-Writes OUT/model, OUT/config.toml and OUT/train/metrics.jsonl (and OUT/train/eval.jsonl with `train.eval_every`). Runs unchanged under `torchrun --nproc_per_node N`.
+Writes OUT/model, OUT/config.toml and OUT/train/metrics.jsonl (and OUT/train/eval.jsonl, the held-out check, with
+`train.eval_every`). Runs unchanged under `torchrun --nproc_per_node N`.
 """
 
 from __future__ import annotations
@@ -113,9 +114,9 @@ def make_reward_fn(tok: Tokenizer, cfg: RewardConfig, stratify_cot_mode: bool = 
 
 def make_eval_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env):
     """The held-out check for `grpo_train(eval_fn=...)`: every rank generates a shard of `samples` greedily and
-    gathers the rest, so the scores are the same on every rank. Keys: eval/n (samples), eval/l2_avg, eval/collision_avg (%),
-    eval/parse_failures, eval/reward_<component> and eval/reward_total (this run's rewards), eval/paper_reward_total
-    (T + F + R + M at weight 1, the results table's reward column)."""
+    gathers the rest, so the scores are the same on every rank. Keys: eval/n (samples), eval/l2_avg,
+    eval/collision_avg (%), eval/parse_failures, eval/reward_<component> and eval/reward_total (this run's rewards),
+    eval/paper_reward_total (T + F + R + M at weight 1, the results table's reward column)."""
     paper = RewardConfig(require_think=recipe.rewards.require_think)
     batch = recipe.train.prompts_per_step * recipe.train.group_size  # a rollout's rows: its memory fits
 
@@ -125,8 +126,8 @@ def make_eval_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env):
                                      constrain=recipe.constrain_trajectory, progress=recipe.train.progress)
         texts = [(p["id"], p["text"]) for p in preds]
         ours = score_predictions(samples, texts, reward_config=recipe.rewards)
-        out = {"eval/n": len(samples), "eval/l2_avg": ours["l2"]["avg"], "eval/collision_avg": ours["collision"]["avg"],
-               "eval/parse_failures": ours["parse_failures"]}
+        out = {"eval/n": len(samples), "eval/l2_avg": ours["l2"]["avg"],
+               "eval/collision_avg": ours["collision"]["avg"], "eval/parse_failures": ours["parse_failures"]}
         out.update({f"eval/reward_{k}": v for k, v in ours["rewards"].items()})
         out["eval/paper_reward_total"] = score_predictions(samples, texts, reward_config=paper)["rewards"]["total"]
         return {k: float("nan") if v is None else v for k, v in out.items()}
