@@ -133,9 +133,9 @@ def plot_curves(metrics_path: str | Path, path: Path) -> list[str]:
             ax_l.plot(e_steps, [r.get("eval/l2_avg", float("nan")) for r in evals], "s--", color="grey",
                       label="eval/l2_avg (m, right)")
             ax_l.set_ylabel("L2 Avg (m)")
-            ax_l.legend(fontsize=7, loc="lower right")
+            ax_l.legend(fontsize=7, loc="center right")
             drawn.append("eval/l2_avg")
-        ax_e.legend(fontsize=7, loc="upper left")
+        ax_e.legend(fontsize=7, loc="center left")
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
