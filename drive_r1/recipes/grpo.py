@@ -129,7 +129,9 @@ def make_eval_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env):
         out = {"eval/n": len(samples), "eval/l2_avg": ours["l2"]["avg"],
                "eval/collision_avg": ours["collision"]["avg"], "eval/parse_failures": ours["parse_failures"]}
         out.update({f"eval/reward_{k}": v for k, v in ours["rewards"].items()})
-        out["eval/paper_reward_total"] = score_predictions(samples, texts, reward_config=paper)["rewards"]["total"]
+        # the same texts under the paper's four (predictions come back in sample order); L2 and collision once
+        paper_total, _ = compute_rewards(parse_many([p["text"] for p in preds]), samples, paper)
+        out["eval/paper_reward_total"] = float(np.mean(paper_total))
         return {k: float("nan") if v is None else v for k, v in out.items()}
 
     return eval_fn
