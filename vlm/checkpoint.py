@@ -1,9 +1,11 @@
 """Checkpoint directories: `config.json` + `model.safetensors` (or a sharded index) + `tokenizer.json`.
 
-Three layouts load:
+Four layouts load:
   * this project's (`"architecture": "DriveR1VLM"`), keys as in `VLM.state_dict()`;
-  * an HF `Qwen2ForCausalLM` directory, as a text-only VLM (file keys gain the `language_model.` prefix);
-  * a released InternVL2 `InternVLChatModel` with a Qwen2 LM (InternVL2-1B), keys as-is.
+  * an HF `Qwen2ForCausalLM` or `Phi3ForCausalLM` directory, as a text-only VLM (file keys gain the
+    `language_model.` prefix);
+  * a released InternVL2 `InternVLChatModel`, keys as-is, with the LM of InternVL2-1B (Qwen2), 2B (InternLM2) or
+    4B (Phi-3).
 The model is built on the meta device and the tensors are assigned with a strict key check. Nothing is pickled.
 """
 
@@ -21,8 +23,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from .intern_vit import InternViTConfig
-from .model import ARCHITECTURE, VLM, VLMConfig
-from .qwen2 import Qwen2Config
+from .model import ARCHITECTURE, LM_CLASSES, VLM, VLMConfig
 from .tokenizer import IM_END, IMG_CONTEXT, PAD, Tokenizer
 
 WEIGHTS, INDEX, CONFIG, TOKENIZER = "model.safetensors", "model.safetensors.index.json", "config.json", "tokenizer.json"
@@ -39,21 +40,23 @@ def read_config(path: Path) -> tuple[VLMConfig, str]:
     arch = raw.get("architecture") or (raw.get("architectures") or [None])[0]
     if arch == ARCHITECTURE:
         return VLMConfig.from_dict(raw), ""
-    if arch == "Qwen2ForCausalLM":
-        return VLMConfig(lm=Qwen2Config.from_hf(raw)), "language_model."
+    if arch in ("Qwen2ForCausalLM", "Phi3ForCausalLM"):
+        return VLMConfig(lm=LM_CLASSES[arch][0].from_hf(raw)), "language_model."
     if arch == "InternVLChatModel":
         llm = raw.get("llm_config", {})
         llm_arch = (llm.get("architectures") or [None])[0]
-        if llm_arch != "Qwen2ForCausalLM":
-            raise ValueError(f"{path}: InternVL with LM {llm_arch!r} is not supported (only Qwen2ForCausalLM)")
+        if llm_arch not in LM_CLASSES:  # the LMs of InternVL2-1B, 2B and 4B
+            raise ValueError(f"{path}: InternVL with LM {llm_arch!r} is not supported (only {', '.join(LM_CLASSES)})")
         if raw.get("ps_version", "v2") != "v2":
             raise ValueError(f"{path}: ps_version {raw['ps_version']!r} is not supported (only v2)")
         if raw.get("select_layer", -1) != -1:
             raise ValueError(f"{path}: select_layer {raw['select_layer']} is not supported (only -1)")
         vision = InternViTConfig.from_internvl(raw.get("vision_config", {}))
-        return VLMConfig(lm=Qwen2Config.from_hf(llm), vision=vision, downsample_ratio=raw.get("downsample_ratio", 0.5)), ""
+        return VLMConfig(lm=LM_CLASSES[llm_arch][0].from_hf(llm), vision=vision,
+                         downsample_ratio=raw.get("downsample_ratio", 0.5)), ""
     raise ValueError(
-        f"{path}: unknown architecture {arch!r}; expected {ARCHITECTURE!r}, 'Qwen2ForCausalLM' or 'InternVLChatModel'"
+        f"{path}: unknown architecture {arch!r}; expected {ARCHITECTURE!r}, 'Qwen2ForCausalLM', 'Phi3ForCausalLM' or "
+        "'InternVLChatModel'"
     )
 
 
@@ -87,7 +90,8 @@ def load_model(path: str | os.PathLike, dtype: torch.dtype = torch.float32, devi
     with torch.device("meta"):
         model = VLM(cfg)
     state = {prefix + k: v for k, v in _read_tensors(d).items()}
-    head = "language_model.lm_head.weight"
+    lm = model.language_model
+    head, embed = f"language_model.{lm.head_key}", f"language_model.{lm.embed_key}"
     expected = set(model.state_dict().keys())
     if cfg.lm.tie_word_embeddings:
         expected.discard(head)
@@ -106,7 +110,7 @@ def load_model(path: str | os.PathLike, dtype: torch.dtype = torch.float32, devi
             raise ValueError(f"{d}: tensor {k} has shape {tuple(v.shape)}, the config needs {tuple(ref[k].shape)}")
     state = {k: v.to(device=device, dtype=dtype) for k, v in state.items()}
     if cfg.lm.tie_word_embeddings:
-        state[head] = state["language_model.model.embed_tokens.weight"]
+        state[head] = state[embed]
     model.load_state_dict(state, strict=True, assign=True)
     model.language_model.tie_weights()  # assign=True replaced the shared Parameter by two; share one again
     return model
@@ -136,7 +140,7 @@ def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike) -> None
     try:
         state = model.state_dict()
         if model.cfg.lm.tie_word_embeddings:
-            state.pop("language_model.lm_head.weight")  # safetensors refuses shared storage
+            state.pop(f"language_model.{model.language_model.head_key}")  # safetensors refuses shared storage
         save_file({k: v.detach().contiguous().cpu() for k, v in state.items()}, str(tmp / WEIGHTS))
         config: dict[str, Any] = model.cfg.to_dict()
         (tmp / CONFIG).write_text(json.dumps(config, indent=2) + "\n")

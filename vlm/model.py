@@ -1,4 +1,5 @@
-"""The InternVL-style VLM: `vision_model` (InternViT) -> pixel shuffle -> `mlp1` -> `language_model` (Qwen2).
+"""The InternVL-style VLM: `vision_model` (InternViT) -> pixel shuffle -> `mlp1` -> `language_model` (Qwen2 as in
+InternVL2-1B, InternLM2 as in 2B or Phi-3 as in 4B; `LM_CLASSES`).
 
 Children and their keys equal the released InternVL2 checkpoints, so those load with a strict key check. With
 `vision=None` it is a text-only LM (an HF Qwen2 directory loads this way).
@@ -18,12 +19,20 @@ from torch import nn
 
 from . import sampler
 from .intern_vit import InternVisionModel, InternViTConfig
+from .internlm2 import InternLM2Config, InternLM2ForCausalLM
+from .phi3 import Phi3Config, Phi3ForCausalLM
 from .qwen2 import Qwen2Config, Qwen2ForCausalLM
+
+# config.json's "lm_architecture" -> (config class, LM class); the names are the HF classes'.
+LM_CLASSES: dict[str, tuple[type[Qwen2Config], type[Qwen2ForCausalLM]]] = {
+    c.architecture: (c, m) for c, m in ((Qwen2Config, Qwen2ForCausalLM), (Phi3Config, Phi3ForCausalLM),
+                                        (InternLM2Config, InternLM2ForCausalLM))
+}
 
 
 @dataclass
 class VLMConfig:
-    lm: Qwen2Config = field(default_factory=Qwen2Config)
+    lm: Qwen2Config = field(default_factory=Qwen2Config)  # or a subclass: Phi3Config, InternLM2Config
     vision: InternViTConfig | None = None  # None = text-only LM
     downsample_ratio: float = 0.5  # pixel shuffle: each 2x2 patch block becomes one LM token
     img_context_token_id: int = -1  # the <IMG_CONTEXT> id whose embeddings are replaced by image features
@@ -45,6 +54,7 @@ class VLMConfig:
     def to_dict(self) -> dict[str, Any]:
         return {
             "architecture": ARCHITECTURE,
+            "lm_architecture": self.lm.architecture,
             "lm": self.lm.to_dict(),
             "vision": None if self.vision is None else self.vision.to_dict(),
             "downsample_ratio": self.downsample_ratio,
@@ -57,9 +67,12 @@ class VLMConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> VLMConfig:
+        arch = d.get("lm_architecture", Qwen2Config.architecture)
+        if arch not in LM_CLASSES:
+            raise ValueError(f"config.json: lm_architecture {arch!r} is not one of {sorted(LM_CLASSES)}")
         try:
             return cls(
-                lm=Qwen2Config(**d["lm"]),
+                lm=LM_CLASSES[arch][0](**d["lm"]),
                 vision=None if d.get("vision") is None else InternViTConfig(**d["vision"]),
                 downsample_ratio=d.get("downsample_ratio", 0.5),
                 img_context_token_id=d.get("img_context_token_id", -1),
@@ -170,7 +183,7 @@ class VLM(nn.Module):
         else:
             self.vision_model = None
             self.mlp1 = None
-        self.language_model = Qwen2ForCausalLM(cfg.lm)
+        self.language_model = LM_CLASSES[cfg.lm.architecture][1](cfg.lm)
 
     def init_weights(self, std: float = 0.02, generator: torch.Generator | None = None) -> VLM:
         """Random init as HF does for Qwen2 (normal(0, std) matrices, zero biases, unit norms), for fresh models."""

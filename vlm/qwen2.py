@@ -1,4 +1,6 @@
-"""Qwen2-style decoder LM. Module names equal the HF `Qwen2ForCausalLM` checkpoint keys.
+"""Qwen2-style decoder LM. Module names equal the HF `Qwen2ForCausalLM` checkpoint keys. The other InternVL2 LMs,
+Phi-3 (InternVL2-4B, `vlm.phi3`) and InternLM2 (InternVL2-2B, `vlm.internlm2`), subclass these classes with their
+own projections, names and RoPE, and share the attention core (`attend`) and the forward.
 
 RMSNorm, RoPE (theta configurable), grouped-query attention through SDPA, SwiGLU MLP, optional q/k/v bias,
 tied or untied head. One forward serves three callers:
@@ -11,7 +13,7 @@ Rows may have different lengths: the caller passes per-row `positions` and a boo
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -21,6 +23,8 @@ from torch.utils.checkpoint import checkpoint
 
 @dataclass
 class Qwen2Config:
+    architecture: ClassVar[str] = "Qwen2ForCausalLM"  # the HF class name, in config.json's "architectures"
+
     vocab_size: int = 2048  # rows of embed_tokens and lm_head
     hidden_size: int = 512
     intermediate_size: int = 1408  # SwiGLU width
@@ -132,6 +136,33 @@ def attention_mask(key_valid: torch.Tensor, q_pos: torch.Tensor) -> torch.Tensor
     return ((causal[None] & key_valid[:, None, :]) | own[None])[:, None]
 
 
+def attend(q, k, v, cos, sin, mask, kv, layer: int, cache_pos: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The attention core every decoder here shares, after its own projections.
+
+    q [B, Hq, T, D], k and v [B, Hkv, T, D], before RoPE -> (out [B, T, Hq*D], the layer's full k and v). The new k
+    and v go into the StaticKV at `cache_pos`, or after the prefix list's (k, v), or stand alone (kv None).
+    """
+    b, n_heads, t, d = q.shape
+    n_kv = k.shape[1]
+    q = q * cos + _rotate_half(q) * sin
+    k = k * cos + _rotate_half(k) * sin
+    if isinstance(kv, StaticKV):
+        kv.k[layer][:, :, cache_pos : cache_pos + t] = k
+        kv.v[layer][:, :, cache_pos : cache_pos + t] = v
+        k, v = kv.k[layer][:, :, : cache_pos + t], kv.v[layer][:, :, : cache_pos + t]
+    elif kv is not None:
+        pk, pv = kv[layer]
+        k, v = torch.cat((pk, k), dim=2), torch.cat((pv, v), dim=2)
+    if t == 1 and n_heads != n_kv:
+        # Decoding: fold each kv head's query heads into the query axis, so SDPA runs plain attention on the
+        # cache without expanding K/V per query head (about 1.5x faster on CPU at 24 rows x 350 keys).
+        out = F.scaled_dot_product_attention(q.view(b, n_kv, n_heads // n_kv, d), k, v, attn_mask=mask)
+        out = out.view(b, n_heads, 1, d)
+    else:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=n_heads != n_kv)
+    return out.transpose(1, 2).reshape(b, t, -1), k, v
+
+
 class Qwen2Attention(nn.Module):
     def __init__(self, cfg: Qwen2Config) -> None:
         super().__init__()
@@ -146,24 +177,8 @@ class Qwen2Attention(nn.Module):
         q = self.q_proj(x).view(b, t, self.n_heads, self.head_dim).transpose(1, 2)  # [B, Hq, T, D]
         k = self.k_proj(x).view(b, t, self.n_kv, self.head_dim).transpose(1, 2)  # [B, Hkv, T, D]
         v = self.v_proj(x).view(b, t, self.n_kv, self.head_dim).transpose(1, 2)
-        q = q * cos + _rotate_half(q) * sin
-        k = k * cos + _rotate_half(k) * sin
-        if isinstance(kv, StaticKV):
-            kv.k[layer][:, :, cache_pos : cache_pos + t] = k
-            kv.v[layer][:, :, cache_pos : cache_pos + t] = v
-            k, v = kv.k[layer][:, :, : cache_pos + t], kv.v[layer][:, :, : cache_pos + t]
-        elif kv is not None:
-            pk, pv = kv[layer]
-            k, v = torch.cat((pk, k), dim=2), torch.cat((pv, v), dim=2)
-        if t == 1 and self.n_heads != self.n_kv:
-            # Decoding: fold each kv head's query heads into the query axis, so SDPA runs plain attention on the
-            # cache without expanding K/V per query head (about 1.5x faster on CPU at 24 rows x 350 keys).
-            rep = self.n_heads // self.n_kv
-            out = F.scaled_dot_product_attention(q.view(b, self.n_kv, rep, self.head_dim), k, v, attn_mask=mask)
-            out = out.view(b, self.n_heads, 1, self.head_dim)
-        else:
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=self.n_heads != self.n_kv)
-        return self.o_proj(out.transpose(1, 2).reshape(b, t, -1)), k, v
+        out, k, v = attend(q, k, v, cos, sin, mask, kv, layer, cache_pos)
+        return self.o_proj(out), k, v
 
 
 class Qwen2MLP(nn.Module):
@@ -178,12 +193,15 @@ class Qwen2MLP(nn.Module):
 
 
 class Qwen2DecoderLayer(nn.Module):
+    attn_cls: type[nn.Module] = Qwen2Attention
+    mlp_cls: type[nn.Module] = Qwen2MLP
+
     def __init__(self, cfg: Qwen2Config) -> None:
         super().__init__()
         self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
-        self.self_attn = Qwen2Attention(cfg)
+        self.self_attn = type(self).attn_cls(cfg)
         self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
-        self.mlp = Qwen2MLP(cfg)
+        self.mlp = type(self).mlp_cls(cfg)
 
     def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int):
         a, k, v = self.self_attn(self.input_layernorm(x), cos, sin, mask, kv, layer, cache_pos)
@@ -193,13 +211,22 @@ class Qwen2DecoderLayer(nn.Module):
 
 
 class Qwen2Model(nn.Module):
+    """The decoder stack. Phi-3 and InternLM2 (`vlm.phi3`, `vlm.internlm2`) subclass it with their own layers, RoPE
+    and, for InternLM2, the embedding's name; `forward` is the one all three run."""
+
+    layer_cls: type[nn.Module] = Qwen2DecoderLayer
+
     def __init__(self, cfg: Qwen2Config) -> None:
         super().__init__()
         self.cfg = cfg
         self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.hidden_size)
-        self.layers = nn.ModuleList(Qwen2DecoderLayer(cfg) for _ in range(cfg.num_hidden_layers))
+        self.layers = nn.ModuleList(type(self).layer_cls(cfg) for _ in range(cfg.num_hidden_layers))
         self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
         self.gradient_checkpointing = False
+
+    def rope(self, positions: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """positions [B, T] -> cos, sin [B, 1, T, D]."""
+        return rope_cos_sin(positions, self.cfg.head_dim, self.cfg.rope_theta, dtype)
 
     def forward(
         self,
@@ -218,7 +245,7 @@ class Qwen2Model(nn.Module):
         t = embeds.shape[1]
         if key_valid.shape[1] != cache_pos + t:
             raise ValueError(f"key_valid covers {key_valid.shape[1]} slots, expected cache_pos+T = {cache_pos + t}")
-        cos, sin = rope_cos_sin(positions, self.cfg.head_dim, self.cfg.rope_theta, embeds.dtype)
+        cos, sin = self.rope(positions, embeds.dtype)
         mask = attention_mask(key_valid, torch.arange(cache_pos, cache_pos + t, device=embeds.device))
         x, kvs = embeds, []
         use_ckpt = self.gradient_checkpointing and torch.is_grad_enabled() and not isinstance(kv, StaticKV)
@@ -232,13 +259,15 @@ class Qwen2Model(nn.Module):
 
 
 class Qwen2ForCausalLM(nn.Module):
+    model_cls: type[Qwen2Model] = Qwen2Model
+    head_key, embed_key = "lm_head.weight", "model.embed_tokens.weight"  # state-dict keys (a tied head shares)
+
     def __init__(self, cfg: Qwen2Config) -> None:
         super().__init__()
         self.cfg = cfg
-        self.model = Qwen2Model(cfg)
+        self.model = type(self).model_cls(cfg)
         self.lm_head = nn.Linear(cfg.hidden_size, cfg.vocab_size, bias=False)
-        if cfg.tie_word_embeddings:
-            self.lm_head.weight = self.model.embed_tokens.weight
+        self.tie_weights()
 
     def tie_weights(self) -> None:
         if self.cfg.tie_word_embeddings:
