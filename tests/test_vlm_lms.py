@@ -12,9 +12,9 @@ import math
 import pytest
 import torch
 from safetensors.torch import save_file
-from vlm_testlib import tiny_tokenizer
+from vlm_testlib import internlm2_llm_config, internvl_dir, phi3_llm_config, tiny_tokenizer
 
-from vlm import VLM, VLMPrompt, load_model, load_pretrained, preset
+from vlm import VLMPrompt, load_model, load_pretrained
 from vlm.internlm2 import InternLM2Config, InternLM2ForCausalLM
 from vlm.phi3 import Phi3Config
 from vlm.sampler import SamplingParams, left_pad, left_padded_positions
@@ -29,6 +29,7 @@ def phi3_dir(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("hf_phi3")
     tok = tiny_tokenizer()
+    tok.use_template("phi3")  # the vocabulary then holds <|user|>, <|end|> ..., as Phi-3's does
     g = torch.Generator().manual_seed(3)
     head_dim = 16
     short = (1.0 + torch.rand(head_dim // 2, generator=g)).tolist()
@@ -152,12 +153,8 @@ def _internlm2_state(llama) -> dict[str, torch.Tensor]:
 
 
 def _internlm2_hf_config(llama) -> dict:
-    c = llama.config
-    return {"architectures": ["InternLM2ForCausalLM"], "vocab_size": c.vocab_size, "hidden_size": c.hidden_size,
-            "intermediate_size": c.intermediate_size, "num_hidden_layers": c.num_hidden_layers,
-            "num_attention_heads": c.num_attention_heads, "num_key_value_heads": c.num_key_value_heads,
-            "rope_theta": 1e6, "rms_norm_eps": 1e-5, "max_position_embeddings": 256, "bias": c.attention_bias,
-            "rope_scaling": {"type": "dynamic", "factor": 2.0}, "tie_word_embeddings": False}
+    """The llm_config of the Llama reference's sizes (`internlm2_llm_config` is built to match them)."""
+    return internlm2_llm_config(llama.config.vocab_size, llama.config.attention_bias)
 
 
 @pytest.mark.parametrize("bias", [False, True])
@@ -194,49 +191,23 @@ def test_internlm2_dynamic_rope_past_its_context_is_refused():
         ours.model(ours.model.embed_tokens(ids), torch.arange(9)[None], torch.ones(1, 9, dtype=torch.bool))
 
 
-def _internvl_dir(path, llm_config: dict, lm_cfg, template: str) -> VLM:
-    """A released-layout InternVL2 directory around the micro ViT and the given LM config; returns the model saved."""
-    from dataclasses import replace
-
-    base = preset("micro")
-    cfg = replace(base, lm=lm_cfg)
-    src = VLM(cfg).init_weights(generator=torch.Generator().manual_seed(0))
-    save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(path / "model.safetensors"))
-    vit = cfg.vision
-    (path / "config.json").write_text(json.dumps({
-        "architectures": ["InternVLChatModel"], "downsample_ratio": 0.5, "ps_version": "v2", "select_layer": -1,
-        "template": template,
-        "vision_config": {"architectures": ["InternVisionModel"], "image_size": vit.image_size, "patch_size": 14,
-                          "hidden_size": vit.hidden_size, "num_hidden_layers": vit.num_hidden_layers,
-                          "num_attention_heads": vit.num_attention_heads, "intermediate_size": vit.intermediate_size,
-                          "qk_normalization": False, "norm_type": "layer_norm", "layer_norm_eps": 1e-6},
-        "llm_config": llm_config,
-    }))
-    return src
-
-
 @pytest.mark.parametrize("which", ["2B", "4B"])
 def test_internvl2_2b_and_4b_layouts_load_with_their_keys(tmp_path, which):
     if which == "2B":
-        llama = _llama_reference(False, seed=5)
-        llm = _internlm2_hf_config(llama)
-        lm_cfg = InternLM2Config.from_hf(llm)
+        llm, lm_cls = internlm2_llm_config(96), InternLM2Config
         keys = ("language_model.model.tok_embeddings.weight", "language_model.output.weight",
                 "language_model.model.layers.1.attention.wqkv.weight",
                 "language_model.model.layers.1.feed_forward.w3.weight")
     else:
-        llm = {"architectures": ["Phi3ForCausalLM"], "vocab_size": 96, "hidden_size": 64, "intermediate_size": 80,
-               "num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 4, "rope_theta": 1e4,
-               "max_position_embeddings": 4 * ORIG, "original_max_position_embeddings": ORIG,
-               "rope_scaling": {"type": "su", "short_factor": [1.5] * 8, "long_factor": [3.0] * 8}}
-        lm_cfg = Phi3Config.from_hf(llm)
+        llm, lm_cls = phi3_llm_config(96), Phi3Config
         keys = ("language_model.model.embed_tokens.weight", "language_model.lm_head.weight",
                 "language_model.model.layers.1.self_attn.qkv_proj.weight",
                 "language_model.model.layers.1.mlp.gate_up_proj.weight")
-    src = _internvl_dir(tmp_path, llm, lm_cfg, "internlm2-chat" if which == "2B" else "phi3-chat")
+    src = internvl_dir(tmp_path, llm, "internlm2-chat" if which == "2B" else "phi3-chat")
     assert set(keys) <= set(src.state_dict())
     loaded = load_model(tmp_path)
-    assert type(loaded.cfg.lm) is type(lm_cfg)
+    assert type(loaded.cfg.lm) is lm_cls
+    assert loaded.cfg.chat_template == ("chatml" if which == "2B" else "phi3")
     for k, v in src.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
     # An image prompt runs end to end: the features land in the LM, and the round trip through our own layout
@@ -253,7 +224,7 @@ def test_internvl2_2b_and_4b_layouts_load_with_their_keys(tmp_path, which):
     from vlm import save_pretrained
 
     save_pretrained(loaded, tiny_tokenizer(), tmp_path / "ours")
-    assert json.loads((tmp_path / "ours" / "config.json").read_text())["lm_architecture"] == lm_cfg.architecture
+    assert json.loads((tmp_path / "ours" / "config.json").read_text())["lm_architecture"] == lm_cls.architecture
     again = load_model(tmp_path / "ours")
     again.cfg.img_context_token_id = 9
     with torch.no_grad():
@@ -265,3 +236,75 @@ def test_unsupported_internvl_lm_is_named(tmp_path):
         "architectures": ["InternVLChatModel"], "llm_config": {"architectures": ["LlamaForCausalLM"]}}))
     with pytest.raises(ValueError, match="InternVL with LM 'LlamaForCausalLM' is not supported"):
         load_model(tmp_path)
+
+
+def test_unknown_internvl_template_is_named(tmp_path):
+    llama = _llama_reference(False, seed=5)
+    llm = _internlm2_hf_config(llama)
+    internvl_dir(tmp_path, llm, "vicuna_v1.1")
+    with pytest.raises(ValueError, match="template 'vicuna_v1.1' is not supported"):
+        load_model(tmp_path)
+
+
+def test_phi3_chat_template_layout():
+    """phi3-chat as InternVL2-4B writes it: <|user|>\n{Q}<|end|><|assistant|>\n, no newline after <|end|>."""
+    from vlm import encode_chat, encode_prompt
+    from vlm.chat import render
+    from vlm.tokenizer import CHAT_TEMPLATES
+
+    tok = tiny_tokenizer()
+    tok.use_template("phi3")
+    msgs = [{"role": "system", "content": "drive"}, {"role": "user", "content": "<image>\nthe car"},
+            {"role": "assistant", "content": "stop"}]
+    text = render(msgs, image_tokens=2, template=CHAT_TEMPLATES["phi3"])
+    assert text == ("<|system|>\ndrive<|end|><|user|>\n<img><IMG_CONTEXT><IMG_CONTEXT></img>\nthe car<|end|>"
+                    "<|assistant|>\nstop<|end|>")
+    ids, mask = encode_chat(tok, msgs, image_tokens=2)
+    assert ids == tok.encode(text)
+    assert tok.decode([i for i, m in zip(ids, mask) if m]) == "stop<|end|>"
+    assert ids[-1] == tok.end_of_turn_id == tok.token_id("<|end|>")
+    prompt = encode_prompt(tok, msgs[:2], image_tokens=2)
+    assert tok.decode(prompt).endswith("the car<|end|><|assistant|>\n")
+    with pytest.raises(ValueError, match="unknown chat template 'llama3'"):
+        tok.use_template("llama3")
+
+
+def test_missing_special_tokens_get_mean_rows(phi3_dir, tmp_path, capsys):
+    """A checkpoint whose vocabulary lacks the project's special tokens (a released Phi-3 has no <think>): they
+    get new embedding and head rows at the mean of the old ones, and the old ids score as before."""
+    import shutil
+
+    d, hf, tok = phi3_dir
+    for f in ("config.json", "model.safetensors"):
+        shutil.copy(d / f, tmp_path / f)
+    small = tiny_tokenizer()  # the same vocabulary without <|system|>, <|user|>, <|assistant|>, <|end|>
+    small.tok.save(str(tmp_path / "tokenizer.json"))
+    rows = hf.config.vocab_size
+    cut = json.loads((tmp_path / "config.json").read_text())
+    cut["vocab_size"] = rows - 4
+    (tmp_path / "config.json").write_text(json.dumps(cut))
+    from safetensors.torch import load_file
+
+    state = load_file(str(tmp_path / "model.safetensors"))
+    for k in ("model.embed_tokens.weight", "lm_head.weight"):
+        state[k] = state[k][: rows - 4].contiguous()
+    save_file(state, str(tmp_path / "model.safetensors"))
+    ours, t2 = load_pretrained(tmp_path)
+    assert "added 4 embedding rows, at the mean embedding, for <|system|>, <|user|>, <|assistant|>, <|end|>" in (
+        capsys.readouterr().err)
+    lm = ours.language_model
+    assert lm.cfg.vocab_size == t2.vocab_size == rows and lm.lm_head.weight.shape[0] == rows
+    assert torch.allclose(lm.model.embed_tokens.weight[-1], state["model.embed_tokens.weight"].mean(0))
+    assert torch.allclose(lm.lm_head.weight[-2], state["lm_head.weight"].mean(0))
+    assert ours.cfg.stop_token_ids[0] == t2.token_id("<|end|>")
+    ids = torch.tensor([tok.encode("the ego car keeps speed")])
+    with torch.no_grad():
+        assert (ours(ids)[..., : rows - 4] - hf(input_ids=ids).logits[..., : rows - 4]).abs().max() < 1e-4
+    # A tokenizer whose own vocabulary is larger than the embeddings is a mismatch, not something to grow.
+    cut["vocab_size"] = rows - 20
+    (tmp_path / "config.json").write_text(json.dumps(cut))
+    for k in ("model.embed_tokens.weight", "lm_head.weight"):
+        state[k] = state[k][: rows - 20].contiguous()
+    save_file(state, str(tmp_path / "model.safetensors"))
+    with pytest.raises(ValueError, match=f"{rows - 4} tokens but the model has {rows - 20} embeddings"):
+        load_pretrained(tmp_path)

@@ -59,3 +59,47 @@ def hf_qwen2_dir(path: Path, tie: bool = False, seed: int = 0, std: float = 0.08
     model.save_pretrained(path, safe_serialization=True)
     tok.save(Path(path) / "tokenizer.json")
     return model, tok
+
+
+def internvl_dir(path: Path, llm_config: dict, template: str, seed: int = 0):
+    """A released-layout InternVL2 directory (InternVLChatModel config.json, the LM's own key names) around the micro
+    ViT and the LM `llm_config` describes (its "architectures" picks Qwen2, InternLM2 or Phi-3). Returns the VLM
+    whose random weights it holds; no tokenizer.json is written."""
+    import json
+    from dataclasses import replace
+
+    from safetensors.torch import save_file
+
+    from vlm import VLM, preset
+    from vlm.model import LM_CLASSES
+
+    cfg = replace(preset("micro"), lm=LM_CLASSES[llm_config["architectures"][0]][0].from_hf(llm_config))
+    src = VLM(cfg).init_weights(generator=torch.Generator().manual_seed(seed))
+    save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(Path(path) / "model.safetensors"))
+    vit = cfg.vision
+    (Path(path) / "config.json").write_text(json.dumps({
+        "architectures": ["InternVLChatModel"], "downsample_ratio": 0.5, "ps_version": "v2", "select_layer": -1,
+        "template": template,
+        "vision_config": {"architectures": ["InternVisionModel"], "image_size": vit.image_size, "patch_size": 14,
+                          "hidden_size": vit.hidden_size, "num_hidden_layers": vit.num_hidden_layers,
+                          "num_attention_heads": vit.num_attention_heads, "intermediate_size": vit.intermediate_size,
+                          "qk_normalization": False, "norm_type": "layer_norm", "layer_norm_eps": 1e-6},
+        "llm_config": llm_config,
+    }))
+    return src
+
+
+def phi3_llm_config(vocab_size: int) -> dict:
+    """A micro Phi-3 llm_config in InternVL2-4B's form (rope_scaling "su", the original context at top level)."""
+    return {"architectures": ["Phi3ForCausalLM"], "vocab_size": vocab_size, "hidden_size": 64,
+            "intermediate_size": 80, "num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 4,
+            "rope_theta": 1e4, "max_position_embeddings": 4096, "original_max_position_embeddings": 1024,
+            "rope_scaling": {"type": "su", "short_factor": [1.5] * 8, "long_factor": [3.0] * 8}}
+
+
+def internlm2_llm_config(vocab_size: int, bias: bool = False) -> dict:
+    """A micro InternLM2 llm_config in InternVL2-2B's form (remote-code keys: bias, rope_scaling type/factor)."""
+    return {"architectures": ["InternLM2ForCausalLM"], "vocab_size": vocab_size, "hidden_size": 64,
+            "intermediate_size": 80, "num_hidden_layers": 2, "num_attention_heads": 8, "num_key_value_heads": 2,
+            "rope_theta": 1e6, "rms_norm_eps": 1e-5, "max_position_embeddings": 256, "bias": bias,
+            "rope_scaling": {"type": "dynamic", "factor": 2.0}, "tie_word_embeddings": False}

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ from safetensors.torch import save_file
 
 from .intern_vit import InternViTConfig
 from .model import ARCHITECTURE, LM_CLASSES, VLM, VLMConfig
-from .tokenizer import IM_END, IMG_CONTEXT, PAD, Tokenizer
+from .tokenizer import IMG_CONTEXT, INTERNVL_TEMPLATES, PAD, Tokenizer
 
 WEIGHTS, INDEX, CONFIG, TOKENIZER = "model.safetensors", "model.safetensors.index.json", "config.json", "tokenizer.json"
 
@@ -41,7 +42,8 @@ def read_config(path: Path) -> tuple[VLMConfig, str]:
     if arch == ARCHITECTURE:
         return VLMConfig.from_dict(raw), ""
     if arch in ("Qwen2ForCausalLM", "Phi3ForCausalLM"):
-        return VLMConfig(lm=LM_CLASSES[arch][0].from_hf(raw)), "language_model."
+        template = "phi3" if arch == "Phi3ForCausalLM" else "chatml"
+        return VLMConfig(lm=LM_CLASSES[arch][0].from_hf(raw), chat_template=template), "language_model."
     if arch == "InternVLChatModel":
         llm = raw.get("llm_config", {})
         llm_arch = (llm.get("architectures") or [None])[0]
@@ -51,8 +53,11 @@ def read_config(path: Path) -> tuple[VLMConfig, str]:
             raise ValueError(f"{path}: ps_version {raw['ps_version']!r} is not supported (only v2)")
         if raw.get("select_layer", -1) != -1:
             raise ValueError(f"{path}: select_layer {raw['select_layer']} is not supported (only -1)")
+        template = raw.get("template", "Hermes-2")
+        if template not in INTERNVL_TEMPLATES:
+            raise ValueError(f"{path}: template {template!r} is not supported (only {', '.join(INTERNVL_TEMPLATES)})")
         vision = InternViTConfig.from_internvl(raw.get("vision_config", {}))
-        return VLMConfig(lm=LM_CLASSES[llm_arch][0].from_hf(llm), vision=vision,
+        return VLMConfig(lm=LM_CLASSES[llm_arch][0].from_hf(llm), vision=vision, chat_template=INTERNVL_TEMPLATES[template],
                          downsample_ratio=raw.get("downsample_ratio", 0.5)), ""
     raise ValueError(
         f"{path}: unknown architecture {arch!r}; expected {ARCHITECTURE!r}, 'Qwen2ForCausalLM', 'Phi3ForCausalLM' or "
@@ -120,14 +125,20 @@ def load_pretrained(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
     """(model, tokenizer) from a checkpoint directory; fills the model's special-token ids from the tokenizer."""
     d = Path(path)
     model = load_model(d, dtype, device)
-    tok = Tokenizer.from_file(d / TOKENIZER)
     cfg = model.cfg
-    if tok.vocab_size > cfg.lm.vocab_size:
-        raise ValueError(f"{d / TOKENIZER}: {tok.vocab_size} tokens but the model has {cfg.lm.vocab_size} embeddings")
+    tok = Tokenizer.from_file(d / TOKENIZER, cfg.chat_template)
+    rows = cfg.lm.vocab_size
+    if tok.vocab_size - len(tok.added) > rows:
+        raise ValueError(f"{d / TOKENIZER}: {tok.vocab_size - len(tok.added)} tokens but the model has {rows} "
+                         "embeddings")
+    if tok.vocab_size > rows:  # a released checkpoint without the project's special tokens (<think>, <trajectory>)
+        new = [t for t in tok.added if tok.token_id(t) >= rows]
+        model.language_model.grow_vocab(tok.vocab_size)
+        print(f"{d}: added {len(new)} embedding rows, at the mean embedding, for {', '.join(new)}", file=sys.stderr)
     if cfg.img_context_token_id < 0:
         cfg.img_context_token_id = tok.token_id(IMG_CONTEXT)
     if not cfg.stop_token_ids:
-        cfg.stop_token_ids = (tok.token_id(IM_END), tok.token_id(PAD))
+        cfg.stop_token_ids = (tok.end_of_turn_id, tok.token_id(PAD))
     cfg.pad_token_id = tok.pad_id
     return model, tok
 

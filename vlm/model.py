@@ -42,6 +42,7 @@ class VLMConfig:
     # (`data.text.format_points`). 2 (GPT-Driver's) for a checkpoint whose config does not say.
     waypoint_decimals: int = 2
     cv_plan_prompt: bool = False  # its planning prompt ends with the constant-velocity plan (data.text)
+    chat_template: str = "chatml"  # vlm.tokenizer.CHAT_TEMPLATES: "chatml" (InternVL2-1B, 2B) or "phi3" (4B)
 
     @property
     def image_tokens_per_image(self) -> int:
@@ -63,6 +64,7 @@ class VLMConfig:
             "stop_token_ids": list(self.stop_token_ids),
             "waypoint_decimals": self.waypoint_decimals,
             "cv_plan_prompt": self.cv_plan_prompt,
+            "chat_template": self.chat_template,
         }
 
     @classmethod
@@ -80,6 +82,7 @@ class VLMConfig:
                 stop_token_ids=tuple(d.get("stop_token_ids", ())),
                 waypoint_decimals=int(d.get("waypoint_decimals", 2)),
                 cv_plan_prompt=bool(d.get("cv_plan_prompt", False)),
+                chat_template=d.get("chat_template", "chatml"),
             )
         except TypeError as e:  # an unknown field name inside lm / vision
             raise ValueError(f"config.json: {e}") from None

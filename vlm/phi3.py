@@ -129,9 +129,10 @@ class Phi3Model(Qwen2Model):
         d = c.head_dim
         inv_freq = 1.0 / (c.rope_theta ** (torch.arange(0, d, 2, dtype=torch.float, device=positions.device) / d))
         if c.rope_short_factor:
-            long = int(positions.max()) + 1 > c.original_max_position_embeddings
-            factors = c.rope_long_factor if long else c.rope_short_factor
-            inv_freq = inv_freq / torch.tensor(factors, dtype=torch.float, device=positions.device)
+            short, long = (torch.tensor(f, dtype=torch.float, device=positions.device)
+                           for f in (c.rope_short_factor, c.rope_long_factor))
+            past = positions.max() + 1 > c.original_max_position_embeddings  # a tensor: no host sync while decoding
+            inv_freq = inv_freq / torch.where(past, long, short)
         freqs = positions[..., None].float() * inv_freq  # [B, T, D/2]
         emb = torch.cat((freqs, freqs), dim=-1)[:, None]  # [B, 1, T, D]
         a = c.rope_attention_factor

@@ -272,3 +272,23 @@ class Qwen2ForCausalLM(nn.Module):
     def tie_weights(self) -> None:
         if self.cfg.tie_word_embeddings:
             self.lm_head.weight = self.model.embed_tokens.weight
+
+    @torch.no_grad()
+    def grow_vocab(self, n: int) -> None:
+        """Give ids vocab_size .. n-1 embedding (and, untied, head) rows, each the mean of the existing rows: the
+        usual start for special tokens added to a pretrained vocabulary."""
+        old = self.cfg.vocab_size
+        if n <= old:
+            return
+        for m in (self.model.embed_tokens, None if self.cfg.tie_word_embeddings else self.lm_head):
+            if m is None:
+                continue
+            w = m.weight
+            m.weight = nn.Parameter(torch.cat((w, w.mean(0, keepdim=True).expand(n - old, -1))),
+                                    requires_grad=w.requires_grad)
+            if isinstance(m, nn.Embedding):
+                m.num_embeddings = n
+            else:
+                m.out_features = n
+        self.cfg.vocab_size = n
+        self.tie_weights()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -18,19 +19,58 @@ IMG_START, IMG_END, IMG_CONTEXT = "<img>", "</img>", "<IMG_CONTEXT>"
 THINK_OPEN, THINK_CLOSE = "<think>", "</think>"
 TRAJ_OPEN, TRAJ_CLOSE = "<trajectory>", "</trajectory>"
 SPECIAL_TOKENS = (PAD, IM_START, IM_END, IMG_START, IMG_END, IMG_CONTEXT, THINK_OPEN, THINK_CLOSE, TRAJ_OPEN, TRAJ_CLOSE)
+ROLES = ("system", "user", "assistant")
+
+
+@dataclass(frozen=True)
+class ChatTemplate:
+    """How a conversation becomes tokens: each message opens with a special token and a header text, and closes
+    with the `end` token (no newline after it). `vlm.chat` encodes with the tokenizer's template."""
+
+    name: str
+    opens: dict[str, tuple[str, str]]  # role -> (the special token that opens its message, the text after it)
+    end: str  # the special token that ends every message, and so the assistant's turn
+
+    @property
+    def special_tokens(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys([t for t, _ in self.opens.values()] + [self.end]))
+
+
+CHAT_TEMPLATES = {
+    # InternVL2-1B's Hermes-2 and 2B's internlm2-chat: <|im_start|>user\n{Q}<|im_end|><|im_start|>assistant\n
+    "chatml": ChatTemplate("chatml", {r: (IM_START, f"{r}\n") for r in ROLES}, IM_END),
+    # InternVL2-4B's phi3-chat: <|user|>\n{Q}<|end|><|assistant|>\n
+    "phi3": ChatTemplate("phi3", {r: (f"<|{r}|>", "\n") for r in ROLES}, "<|end|>"),
+}
+# An InternVL2 config.json's "template" -> ours (InternVL's conversation.py names).
+INTERNVL_TEMPLATES = {"Hermes-2": "chatml", "internlm2-chat": "chatml", "phi3-chat": "phi3"}
 
 
 class Tokenizer:
-    def __init__(self, tok: HFTokenizer) -> None:
+    def __init__(self, tok: HFTokenizer, template: str = "chatml") -> None:
         self.tok = tok
-        missing = [t for t in SPECIAL_TOKENS if tok.token_to_id(t) is None]
-        if missing:
-            # Added tokens are matched before BPE, so "<think>" is always one id and never split.
-            tok.add_special_tokens(missing)
+        self.added: list[str] = []  # the project's special tokens this tokenizer did not have, in the order added
+        self._add_missing(SPECIAL_TOKENS)
         self.pad_id = self.token_id(PAD)
         self.im_start_id, self.im_end_id = self.token_id(IM_START), self.token_id(IM_END)
         self.img_start_id, self.img_end_id = self.token_id(IMG_START), self.token_id(IMG_END)
         self.img_context_id = self.token_id(IMG_CONTEXT)
+        self.use_template(template)
+
+    def _add_missing(self, tokens: Sequence[str]) -> None:
+        missing = [t for t in tokens if self.tok.token_to_id(t) is None]
+        if missing:
+            # Added tokens are matched before BPE, so "<think>" is always one id and never split.
+            self.tok.add_special_tokens(missing)
+            self.added += missing
+
+    def use_template(self, name: str) -> None:
+        """Encode chats with CHAT_TEMPLATES[name] from now on (its tokens are added if the vocabulary lacks them)."""
+        if name not in CHAT_TEMPLATES:
+            raise ValueError(f"unknown chat template {name!r}; expected one of {sorted(CHAT_TEMPLATES)}")
+        self.template = CHAT_TEMPLATES[name]
+        self._add_missing(self.template.special_tokens)
+        self.end_of_turn_id = self.token_id(self.template.end)  # ends the assistant's turn: SFT targets and stops
 
     # ---- construction ----------------------------------------------------------------------------------------
     @classmethod
@@ -53,14 +93,15 @@ class Tokenizer:
         return cls(tok)
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike) -> Tokenizer:
+    def from_file(cls, path: str | os.PathLike, template: str = "chatml") -> Tokenizer:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no tokenizer file")
         try:
-            return cls(HFTokenizer.from_file(str(path)))
+            tok = HFTokenizer.from_file(str(path))
         except Exception as e:  # tokenizers raises its own exception type on a malformed file
             raise ValueError(f"{path}: not a valid tokenizer.json ({e})") from None
+        return cls(tok, template)
 
     def save(self, path: str | os.PathLike) -> None:
         path = Path(path)

@@ -27,7 +27,7 @@ from drive_r1.config import ConfigError, load_config
 from grpo_core.policy import Completions
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
 from vlm.grammar import TokenGrammar, trajectory_grammar
-from vlm.tokenizer import IM_END, PAD, TRAJ_CLOSE, TRAJ_OPEN
+from vlm.tokenizer import PAD, TRAJ_CLOSE, TRAJ_OPEN
 
 SYSTEM_PROMPT_QA = "You are a driving assistant. Answer each numbered question about the camera images briefly."
 IMAGE_MODES = ("real", "blank", "drop")
@@ -132,13 +132,13 @@ def decode_completions(tok: Tokenizer, c: Completions) -> list[str]:
 
 
 def completion_ids(tok: Tokenizer, text: str) -> list[int]:
-    """SFT target ids: the assistant text, then <|im_end|> (as the chat template ends an assistant turn)."""
-    return tok.encode(text) + [tok.im_end_id]
+    """SFT target ids: the assistant text, then the end of turn (<|im_end|> in chatml), as the template ends it."""
+    return tok.encode(text) + [tok.end_of_turn_id]
 
 
 def stop_token_ids(tok: Tokenizer) -> tuple[int, ...]:
-    """Generation ends at </trajectory> (nothing may follow it) or at <|im_end|> / end-of-text."""
-    return (tok.token_id(TRAJ_CLOSE), tok.token_id(IM_END), tok.token_id(PAD))
+    """Generation ends at </trajectory> (nothing may follow it) or at the end of turn / end-of-text."""
+    return (tok.token_id(TRAJ_CLOSE), tok.end_of_turn_id, tok.token_id(PAD))
 
 
 def fresh_model(section: ModelSection, tok: Tokenizer) -> VLM:

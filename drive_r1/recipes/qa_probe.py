@@ -41,8 +41,9 @@ from vlm import SamplingParams, encode_prompt, load_pretrained
 from vlm.tokenizer import IM_END
 
 
-def _norm(text: str | None) -> str:
-    return "" if text is None else " ".join(text.replace(IM_END, "").split()).lower()
+def _norm(text: str | None, end: str = IM_END) -> str:
+    """Answer text compared case- and space-insensitively, without the end-of-turn token `end`."""
+    return "" if text is None else " ".join(text.replace(end, "").split()).lower()
 
 
 def mean_recall(hits: dict[str, list[int]]) -> float:
@@ -58,7 +59,7 @@ def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_ne
     images = ImageStore(image_size_of(model))
     n_img = model.cfg.image_tokens_per_image
     device = model.output_embedding().device
-    params = SamplingParams(max_new_tokens=max_new_tokens, greedy=True, stop_token_ids=(tok.token_id(IM_END),))
+    params = SamplingParams(max_new_tokens=max_new_tokens, greedy=True, stop_token_ids=(tok.end_of_turn_id,))
     nll, tokens = 0.0, 0
     right: dict[str, list[int]] = defaultdict(list)
     by_q: dict[str, list[int]] = defaultdict(list)
@@ -78,7 +79,7 @@ def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_ne
             texts = decode_completions(tok, model.generate(ctx, 1, params))
             for s, text in zip(chunk, texts):
                 for qa, got in zip(s.qa, split_qa_answers(text, len(s.qa))):
-                    right[qa["domain"]].append(int(_norm(got) == _norm(qa["a"])))
+                    right[qa["domain"]].append(int(_norm(got, tok.template.end) == _norm(qa["a"])))
                     by_q[qa["q"]].append(right[qa["domain"]][-1])
                     by_qa[qa["q"]][_norm(qa["a"])].append(right[qa["domain"]][-1])
             bar.update(len(chunk))

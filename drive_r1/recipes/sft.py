@@ -94,7 +94,7 @@ def qa_target(tok, sample, pair_weight: dict[tuple[str, str], float]) -> tuple[l
     line_w = [pair_weight.get((qa["q"], qa["a"]), 1.0) for qa in sample.qa]
     breaks = [i for i, c in enumerate(text) if c == "\n"]  # a newline token belongs to the line it ends
     weights = [line_w[min(bisect_left(breaks, start), len(line_w) - 1)] for start, _ in spans]
-    return ids + [tok.im_end_id], weights + [1.0]
+    return ids + [tok.end_of_turn_id], weights + [1.0]
 
 
 def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple]:
