@@ -308,3 +308,36 @@ def test_missing_special_tokens_get_mean_rows(phi3_dir, tmp_path, capsys):
     save_file(state, str(tmp_path / "model.safetensors"))
     with pytest.raises(ValueError, match=f"{rows - 4} tokens but the model has {rows - 20} embeddings"):
         load_pretrained(tmp_path)
+
+
+# The released configs' sizes (InternVL2-1B / 2B / 4B on the hub), built on the meta device.
+VIT_300M = {"architectures": ["InternVisionModel"], "image_size": 448, "patch_size": 14, "hidden_size": 1024,
+            "num_hidden_layers": 24, "num_attention_heads": 16, "intermediate_size": 4096, "qk_normalization": False,
+            "norm_type": "layer_norm", "layer_norm_eps": 1e-6}
+RELEASED_LMS = {
+    "1B": ({"architectures": ["Qwen2ForCausalLM"], "vocab_size": 151655, "hidden_size": 896,
+            "intermediate_size": 4864, "num_hidden_layers": 24, "num_attention_heads": 14, "num_key_value_heads": 2,
+            "rope_theta": 1e6, "rms_norm_eps": 1e-6, "max_position_embeddings": 32768, "tie_word_embeddings": False},
+           0.94e9),
+    "2B": ({**internlm2_llm_config(92553), "hidden_size": 2048, "intermediate_size": 8192, "num_hidden_layers": 24,
+            "num_attention_heads": 16, "num_key_value_heads": 8, "max_position_embeddings": 32768}, 2.2e9),
+    "4B": ({**phi3_llm_config(32020), "hidden_size": 3072, "intermediate_size": 8192, "num_hidden_layers": 32,
+            "num_attention_heads": 32, "num_key_value_heads": 32, "max_position_embeddings": 131072,
+            "original_max_position_embeddings": 4096,
+            "rope_scaling": {"type": "su", "short_factor": [1.0] * 48, "long_factor": [1.0] * 48}}, 4.15e9),
+}
+
+
+@pytest.mark.parametrize("which", sorted(RELEASED_LMS))
+def test_released_sizes_give_the_published_parameter_counts(which):
+    """InternVL2's published sizes (REFERENCE.md section 2: about 0.94B, 2.2B and 4.15B) from their configs: a
+    wrong fused width (InternLM2's kv heads, Phi-3's gate_up) would be off by 4 % or more."""
+    from vlm import VLM, InternViTConfig, VLMConfig
+    from vlm.model import LM_CLASSES
+
+    llm, published = RELEASED_LMS[which]
+    cfg = VLMConfig(lm=LM_CLASSES[llm["architectures"][0]][0].from_hf(llm), vision=InternViTConfig.from_internvl(VIT_300M))
+    with torch.device("meta"):
+        n = sum(p.numel() for p in VLM(cfg).parameters())
+    assert abs(n / published - 1) < 0.015, (which, n)
+    assert cfg.image_tokens_per_image == 256
