@@ -4,6 +4,8 @@ Layout of `RUN/checkpoints/step-00000042/`:
     model.safetensors        policy weights (tied weights stored once, safetensors.torch.save_model)
     ref_model.safetensors    frozen reference (only when there is one; it may have been synced since the start)
     optimizer.safetensors    optimizer state tensors, keyed `state.<param index>.<name>`
+    (under FSDP, `train.fsdp`: model_rank<r>, ref_model_rank<r> and optimizer_rank<r>.safetensors instead, each
+    rank's own shards, keyed the same; such a checkpoint resumes at the same world size, as every checkpoint does)
     state.json               step, data position, scheduler state, optimizer param groups, the resolved config
     rng_rank<r>.safetensors  per-rank torch/CUDA/numpy RNG tensors
     rng_rank<r>.json         per-rank python/numpy RNG scalars
@@ -28,6 +30,7 @@ import torch
 from safetensors.torch import load_file, load_model, save_file, save_model
 
 from grpo_core.dist import DistEnv, barrier
+from grpo_core.fsdp import is_sharded, like, local
 
 _STEP_DIR = re.compile(r"^step-(\d{8})$")
 
@@ -94,18 +97,22 @@ def _optimizer_split(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor
     for pid, st in sd["state"].items():
         for k, v in st.items():
             if isinstance(v, torch.Tensor):
-                tensors[f"state.{pid}.{k}"] = v.detach().contiguous().cpu()
+                tensors[f"state.{pid}.{k}"] = local(v).detach().contiguous().cpu()
             else:
                 scalars.setdefault(str(pid), {})[k] = v
     groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in sd["param_groups"]]
     return tensors, {"param_groups": groups, "scalar_state": scalars}
 
 
-def _optimizer_join(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
+def _optimizer_join(tensors: dict[str, torch.Tensor], meta: dict[str, Any],
+                    opt: torch.optim.Optimizer) -> dict[str, Any]:
+    """The state dict `opt.load_state_dict` takes; a sharded parameter's state is made a DTensor like it again."""
+    params = [p for g in opt.param_groups for p in g["params"]]
     state: dict[int, dict[str, Any]] = {}
     for key, v in tensors.items():
         _, pid, name = key.split(".", 2)
-        state.setdefault(int(pid), {})[name] = v
+        p = params[int(pid)]
+        state.setdefault(int(pid), {})[name] = like(v, p) if v.shape == local(p).shape else v
     for pid, st in meta["scalar_state"].items():
         state.setdefault(int(pid), {}).update(st)
     groups = []
@@ -115,6 +122,24 @@ def _optimizer_join(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> d
             g["betas"] = tuple(g["betas"])
         groups.append(g)
     return {"state": state, "param_groups": groups}
+
+
+# --- sharded weights (FSDP) -----------------------------------------------------------------------------------
+
+
+def _local_weights(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """This rank's shard of every parameter (tied ones once, under their first name)."""
+    return {n: local(p).detach().contiguous().cpu() for n, p in model.named_parameters()}
+
+
+@torch.no_grad()
+def _load_local_weights(model: torch.nn.Module, tensors: dict[str, torch.Tensor], path: Path) -> None:
+    params = dict(model.named_parameters())
+    if set(params) != set(tensors):
+        raise ValueError(f"{path}: holds {sorted(set(tensors) ^ set(params))[:4]} where the model does not, or "
+                         "the other way round")
+    for n, p in params.items():
+        local(p).copy_(tensors[n])
 
 
 # --- save / find / load ---------------------------------------------------------------------------------------
@@ -170,16 +195,24 @@ def save_checkpoint(
     rng_t, rng_s = rng_state()
     save_file(rng_t, str(tmp / f"rng_rank{env.rank}.safetensors"))
     _write_json(tmp / f"rng_rank{env.rank}.json", rng_s)
+    sharded = is_sharded(model)
+    if sharded:  # every rank writes its own shards
+        save_file(_local_weights(model), str(tmp / f"model_rank{env.rank}.safetensors"))
+        if ref_model is not None:
+            save_file(_local_weights(ref_model), str(tmp / f"ref_model_rank{env.rank}.safetensors"))
+        save_file(_optimizer_split(optimizer)[0], str(tmp / f"optimizer_rank{env.rank}.safetensors"))
     barrier(env, "checkpoint: rng written")
     if env.is_main:
-        save_model(model, str(tmp / "model.safetensors"))
-        if ref_model is not None:
-            save_model(ref_model, str(tmp / "ref_model.safetensors"))
         opt_t, opt_meta = _optimizer_split(optimizer)
-        save_file(opt_t, str(tmp / "optimizer.safetensors"))
+        if not sharded:
+            save_model(model, str(tmp / "model.safetensors"))
+            if ref_model is not None:
+                save_model(ref_model, str(tmp / "ref_model.safetensors"))
+            save_file(opt_t, str(tmp / "optimizer.safetensors"))
         doc = {
             "step": step,
             "world_size": env.world_size,
+            "fsdp": sharded,
             "scheduler": scheduler.state_dict(),
             "optimizer": opt_meta,
             **state,
@@ -215,14 +248,25 @@ def load_checkpoint(
             f"{path / 'state.json'}: checkpoint was written by world_size {doc.get('world_size')}, "
             f"this run has {env.world_size}; per-rank RNG and data shards would not line up"
         )
-    device = next(model.parameters()).device
-    load_model(model, str(path / "model.safetensors"), strict=True, device=str(device))
-    if ref_model is not None:
-        ref_file = path / "ref_model.safetensors"
-        if not ref_file.is_file():
-            raise ValueError(f"{ref_file}: missing; the run has a reference model (beta > 0) but the checkpoint not")
-        load_model(ref_model, str(ref_file), strict=True, device=str(device))
-    optimizer.load_state_dict(_optimizer_join(load_file(str(path / "optimizer.safetensors")), doc["optimizer"]))
+    if bool(doc.get("fsdp")) != is_sharded(model):
+        raise ValueError(f"{path / 'state.json'}: written with fsdp = {bool(doc.get('fsdp'))}, this run has "
+                         f"fsdp = {is_sharded(model)}; resume with the setting it was written with")
+    suffix = f"_rank{env.rank}" if doc.get("fsdp") else ""
+    device = local(next(model.parameters())).device
+    for m, name in ((model, "model"), (ref_model, "ref_model")):
+        if m is None:
+            continue
+        f = path / f"{name}{suffix}.safetensors"
+        if not f.is_file():
+            raise ValueError(f"{f}: missing" + ("; the run has a reference model (beta > 0) but the checkpoint not"
+                                                  if name == "ref_model" else ""))
+        if suffix:
+            _load_local_weights(m, load_file(str(f)), f)
+        else:
+            load_model(m, str(f), strict=True, device=str(device))
+    suffix = f"_rank{env.rank}" if doc.get("fsdp") else ""
+    opt_file = path / f"optimizer{suffix}.safetensors"
+    optimizer.load_state_dict(_optimizer_join(load_file(str(opt_file)), doc["optimizer"], optimizer))
     scheduler.load_state_dict(doc["scheduler"])
     rng_file = path / f"rng_rank{env.rank}.safetensors"
     if not rng_file.is_file():

@@ -18,6 +18,7 @@ import torch
 
 from grpo_core.config import GRPOConfig
 from grpo_core.dist import DistEnv, init_distributed, reduce_sums, shard_range
+from grpo_core.fsdp import check_even, gathered, local, shard
 from grpo_core.losses import aggregate_loss, grpo_token_loss, loss_denominator, masked_sum
 from grpo_core.metrics import MetricsLogger, Sums, mean_std, ratio
 from grpo_core.rollout import RewardFn, RolloutBatch, policy_logprobs, rollout
@@ -160,15 +161,23 @@ def grpo_train(
     """
     cfg.validate()
     env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
-    device = policy.output_embedding().device
+    device = local(policy.output_embedding()).device
     if cfg.gradient_checkpointing and not hasattr(policy, "set_gradient_checkpointing"):
         raise ValueError("gradient_checkpointing = true but the policy has no set_gradient_checkpointing()")
     if hasattr(policy, "set_gradient_checkpointing"):
         policy.set_gradient_checkpointing(cfg.gradient_checkpointing)
     ref = None
     if cfg.beta != 0.0:
-        ref = ref_policy if ref_policy is not None else frozen_shared_copy(policy)
+        # Sharded, the reference is a copy of its own (FSDP gives each module its own sharded parameters).
+        ref = ref_policy if ref_policy is not None else (copy.deepcopy(policy) if cfg.fsdp else frozen_shared_copy(policy))
         ref.requires_grad_(False).eval()
+    if cfg.fsdp:
+        check_even(cfg.prompts_per_step, env, "train.prompts_per_step")
+        if cfg.drop_zero_std_groups:
+            raise ValueError("train.fsdp = true cannot drop zero-std groups: the ranks would run different passes")
+        shard(policy, env)
+        if ref is not None:
+            shard(ref, env)
     params = trainable_params(policy)
     optimizer = build_optimizer(policy, cfg)
     scheduler = build_scheduler(optimizer, cfg, cfg.steps * cfg.mu)
@@ -188,20 +197,22 @@ def grpo_train(
     while run.step < cfg.steps:
         t0 = _sync(device)
         order = stream_take(len(prompts), run.cursor, cfg.prompts_per_step, cfg.seed)
-        local = [prompts[i] for i in order[lo:hi]]
+        mine = [prompts[i] for i in order[lo:hi]]
         sums = Sums()
         policy.eval()
-        with torch.no_grad(), autocast(device, cfg.bf16):
-            ctx = policy.prepare(local)
-            batch = rollout(env, policy, ctx, local, reward_fn, cfg, run.step, sums, grammar, kl_weight_fn)
+        with torch.no_grad(), autocast(device, cfg.bf16), gathered(policy):
+            ctx = policy.prepare(mine)
+            batch = rollout(env, policy, ctx, mine, reward_fn, cfg, run.step, sums, grammar, kl_weight_fn)
         if reward_names is None:
             reward_names = [k[len("reward/") : -len(".n")] for k in sorted(sums.s) if k.startswith("reward/")
                             and k.endswith(".n") and k != "reward/total.n"]
         t1 = _sync(device)
         if cfg.mu > 1:
-            batch.old_logp = _no_grad_logprobs(policy, ctx, batch, cfg)
+            with gathered(policy):
+                batch.old_logp = _no_grad_logprobs(policy, ctx, batch, cfg)
         if ref is not None:
-            batch.ref_logp = _no_grad_logprobs(ref, ctx, batch, cfg)
+            with gathered(ref):
+                batch.ref_logp = _no_grad_logprobs(ref, ctx, batch, cfg)
         t2 = _sync(device)
 
         counts = reduce_sums(env, {"seqs": batch.ids.shape[0], "tokens": batch.loss_mask.sum().item()})
@@ -257,7 +268,7 @@ def _held_out(policy: Any, eval_fn: Any, log: MetricsLogger, step: int, cfg: GRP
     t0 = _sync(device)
     was_training = policy.training
     policy.eval()
-    with torch.no_grad(), autocast(device, cfg.bf16):
+    with torch.no_grad(), autocast(device, cfg.bf16), gathered(policy):
         record = {k: float(v) for k, v in eval_fn(policy).items()}
     policy.train(was_training)
     record["perf/eval_s"] = _sync(device) - t0

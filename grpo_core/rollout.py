@@ -14,6 +14,7 @@ import torch
 
 from grpo_core.config import GRPOConfig
 from grpo_core.dist import DistEnv, rank_seed, reduce_sums
+from grpo_core.fsdp import local
 from grpo_core.logprobs import completion_logprobs
 from grpo_core.losses import group_advantages, same_stratum
 from grpo_core.metrics import Sums
@@ -63,13 +64,10 @@ def policy_logprobs(
 
     Columns after the last generated token of these rows are never run through the model.
     """
-    weight = policy.output_embedding()
     cols = gen_mask.any(dim=0).nonzero()
-    if cols.numel() == 0:
-        zeros = torch.zeros(ids.shape, dtype=torch.promote_types(weight.dtype, torch.float32), device=ids.device)
-        return zeros, zeros.clone()
-    t = int(cols.max()) + 1
+    t = int(cols.max()) + 1 if cols.numel() else 1  # no generated token at all still runs (all ranks run alike)
     hidden = policy.completion_hidden(ctx, prompt_index, ids[:, :t], gen_mask[:, :t])  # [b, t, H]
+    weight = policy.output_embedding()  # read after the pass: under FSDP it is gathered only then
     lp, ent = completion_logprobs(hidden, weight, ids[:, :t], gen_mask[:, :t], temperature, chunk, allowed,
                                   None if states is None else states[:, :t])
     if t == ids.shape[1]:
@@ -95,7 +93,7 @@ def rollout(
     token's state, so that every later log-prob pass masks it the same way.
     kl_weight_fn(ids [B, Tc], gen_mask [B, Tc]) -> [B, Tc]: each kept row's per-token weight on the KL term."""
     g = cfg.group_size
-    device = policy.output_embedding().device
+    device = local(policy.output_embedding()).device
     gen = torch.Generator(device=device).manual_seed(rank_seed(cfg.seed, step, env.rank))
     params = SamplingParams(
         max_new_tokens=cfg.max_new_tokens,

@@ -19,6 +19,7 @@ import torch
 
 from grpo_core.config import SFTConfig
 from grpo_core.dist import DistEnv, init_distributed, reduce_sums, shard_range
+from grpo_core.fsdp import check_even, local, shard
 from grpo_core.logprobs import completion_logprobs
 from grpo_core.losses import masked_sum
 from grpo_core.numbers import NumberTokens, number_token_loss
@@ -87,9 +88,11 @@ def sft_train(
     cfg.validate()
     if cfg.number_loss > 0 and numbers is None:
         raise ValueError("number_loss > 0 needs the vocabulary's number tokens (sft_train(numbers=...))")
-    weight = policy.output_embedding()
     env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
-    device = weight.device
+    if cfg.fsdp:
+        check_even(cfg.batch_size, env, "train.batch_size")
+        shard(policy, env)
+    device = local(policy.output_embedding()).device
     if hasattr(policy, "set_gradient_checkpointing"):
         policy.set_gradient_checkpointing(cfg.gradient_checkpointing)
     elif cfg.gradient_checkpointing:
@@ -120,6 +123,7 @@ def sft_train(
                 t = int(mask[sl].any(dim=0).nonzero().max()) + 1  # columns past every row's end never run
                 sl_ids, sl_mask = ids[sl, :t], mask[sl, :t]
                 hidden = policy.completion_hidden(ctx, rows[sl], sl_ids, sl_mask)  # [b, t, H]
+                weight = policy.output_embedding()  # read after the pass: under FSDP it is gathered only then
                 logp, _ = completion_logprobs(hidden, weight, sl_ids, sl_mask, 1.0, cfg.logprob_chunk)  # [b, t]
                 nll = -masked_sum(logp, sl_mask)
                 loss = nll if weights is None else -masked_sum(logp * weights[sl, :t], sl_mask)

@@ -21,6 +21,7 @@ import torch
 from grpo_core import checkpoint as ckpt
 from grpo_core.config import TrainConfig, to_dict
 from grpo_core.dist import DistEnv, all_reduce_grads, all_reduce_sum, broadcast_params, print0
+from grpo_core.fsdp import local
 from grpo_core.metrics import MetricsLogger
 
 
@@ -177,10 +178,12 @@ def guarded_update(
 
     The schedule advances either way, so lr stays a function of the update index.
     """
-    all_reduce_grads(env, params, cfg.grad_bucket_mb)
-    flag = all_reduce_sum(env, torch.tensor([float(local_nonfinite)], device=params[0].device), "nonfinite flag")
+    if not cfg.fsdp:  # FSDP reduce-scatters (sums) each gradient in backward
+        all_reduce_grads(env, params, cfg.grad_bucket_mb)
+    flag = all_reduce_sum(env, torch.tensor([float(local_nonfinite)], device=local(params[0]).device), "nonfinite flag")
     max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
-    norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm, foreach=False))
+    total = torch.nn.utils.clip_grad_norm_(params, max_norm, foreach=False)
+    norm = float(total.full_tensor() if hasattr(total, "full_tensor") else total)
     skipped = bool(flag.item() > 0) or not math.isfinite(norm)
     if not skipped:
         optimizer.step()
@@ -238,7 +241,7 @@ def start_run(
         changed = sorted(k for k, v in doc.get("config", {}).items() if k not in _RESUME_FREE and now.get(k) != v)
         if changed:
             print0(f"warning: config differs from the checkpoint's in {changed}; continuing with the new values", env=env)
-    else:
+    elif not cfg.fsdp:  # (fsdp.shard broadcast before sharding)
         # Ranks may have initialised differently; from here on they are one model.
         broadcast_params(env, [p.data for p in model.state_dict().values()])
         if ref_model is not None:

@@ -315,3 +315,43 @@ def test_recipes_run_from_released_internvl2_2b_and_4b_layouts(world, tmp_path, 
         text = tok.decode(plan_prompt(s, tok, model, ImageStore(56), cot=True).input_ids)
         assert text.startswith("<|system|>\n") or text.startswith("<|user|>\n"), text[:80]
         assert text.endswith("<|end|><|assistant|>\n") and "<|im_start|>" not in text
+
+
+def test_sft_and_grpo_under_torchrun_with_fsdp(world, tmp_path):
+    """`--set train.fsdp=true` under torchrun: stage-2 SFT and a GRPO step shard the micro VLM over 2 ranks, log
+    the losses a replicated run logs (fp32: the reduction order differs, so to 1e-5), and save one whole model."""
+    from safetensors.torch import load_file
+
+    def run(kind, out, *extra):
+        cfg = "configs/micro/stage2.toml" if kind == "sft" else "configs/micro/grpo.toml"
+        init = world / "init" / "model" if kind == "sft" else tmp_path / "sft-fsdp" / "model"
+        args = ["train", kind, "--config", cfg, "--set", f"out={out}", "--set", f"model.init={init}",
+                "--set", f"data.train={world / 'train.jsonl'}", "--set", "train.progress=false",
+                "--set", "train.steps=2", *extra]
+        if kind == "sft":
+            args += ["--set", "target=long"]
+        else:
+            args += ["--set", "train.max_new_tokens=12", "--set", f"data.val={world / 'val.jsonl'}",
+                     "--set", "train.eval_every=1"]
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m",
+               "drive_r1.cli", *args]
+        proc = subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return [json.loads(line) for line in (out / "train" / "metrics.jsonl").read_text().splitlines()]
+
+    for kind in ("sft", "grpo"):
+        sharded = run(kind, tmp_path / f"{kind}-fsdp", "--set", "train.fsdp=true")
+        plain = run(kind, tmp_path / f"{kind}-plain")
+        key = "train/loss"
+        assert [r[key] for r in sharded] == pytest.approx([r[key] for r in plain], rel=1e-5, abs=1e-7)
+        assert [r["train/grad_norm"] for r in sharded] == pytest.approx([r["train/grad_norm"] for r in plain],
+                                                                        rel=1e-5)
+        a, b = (load_file(str(tmp_path / f"{kind}-{m}" / "model" / "model.safetensors")) for m in ("fsdp", "plain"))
+        assert a.keys() == b.keys()
+        assert all(a[k].shape == b[k].shape for k in a)  # whole tensors, not one rank's shards
+        assert max((a[k] - b[k]).abs().max().item() for k in a) < 1e-3
+    # the held-out check ran sharded (every unit gathered) and scored the same plans
+    ev = [[json.loads(x) for x in (tmp_path / f"grpo-{m}" / "train" / "eval.jsonl").read_text().splitlines()]
+          for m in ("fsdp", "plain")]
+    assert [r["step"] for r in ev[0]] == [r["step"] for r in ev[1]] == [0, 1, 2]
+    assert ev[0][0]["eval/reward_total"] == pytest.approx(ev[1][0]["eval/reward_total"], rel=1e-6)

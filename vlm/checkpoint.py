@@ -143,15 +143,16 @@ def load_pretrained(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
     return model, tok
 
 
-def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike) -> None:
-    """Write config.json, model.safetensors and tokenizer.json into a temp dir, then rename it into place."""
+def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike, state: dict | None = None) -> None:
+    """Write config.json, model.safetensors and tokenizer.json into a temp dir, then rename it into place. `state`
+    (default: model.state_dict()) gives the weights, e.g. a sharded model's gathered in full."""
     d = Path(path)
     d.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".tmp-"))
     try:
-        state = model.state_dict()
+        state = dict(model.state_dict() if state is None else state)
         if model.cfg.lm.tie_word_embeddings:
-            state.pop(f"language_model.{model.language_model.head_key}")  # safetensors refuses shared storage
+            state.pop(f"language_model.{model.language_model.head_key}", None)  # safetensors refuses shared storage
         save_file({k: v.detach().contiguous().cpu() for k, v in state.items()}, str(tmp / WEIGHTS))
         config: dict[str, Any] = model.cfg.to_dict()
         (tmp / CONFIG).write_text(json.dumps(config, indent=2) + "\n")

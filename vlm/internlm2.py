@@ -124,7 +124,8 @@ class InternLM2Model(Qwen2Model):
         c = self.cfg
         if c.rope_scaling_type == "linear":
             positions = positions.float() / c.rope_scaling_factor
-        elif c.rope_scaling_type == "dynamic" and int(positions.max()) + 1 > c.max_position_embeddings:
+        elif (c.rope_scaling_type == "dynamic" and positions.numel()
+              and int(positions.max()) + 1 > c.max_position_embeddings):
             raise ValueError(f"positions past max_position_embeddings {c.max_position_embeddings} need InternLM2's "
                              "dynamic NTK RoPE, which is not supported")
         return rope_cos_sin(positions, c.head_dim, c.rope_theta, dtype)

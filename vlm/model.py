@@ -262,7 +262,9 @@ class VLM(nn.Module):
         weight (None for a text-only model)."""
         if self.vision_model is None:
             return None
-        return hash(tuple(p.data_ptr() for p in self.vision_model.parameters()))
+        # A sharded (FSDP) parameter's own storage is its local shard.
+        return hash(tuple((p.to_local() if hasattr(p, "to_local") else p).data_ptr()
+                          for p in self.vision_model.parameters()))
 
     @staticmethod
     def _has_images(ctx: VLMContext, i: int) -> bool:
@@ -322,8 +324,8 @@ class VLM(nn.Module):
         lm = self.language_model.model
         first = prefix_h[:, -1].index_select(0, rows)[:, None]  # [B, 1, H]
         tc = completion_ids.shape[1]
-        if tc <= 1:
-            return first[:, :tc]
+        if tc == 0:
+            return first[:, :0]
         kv_rows = [(k.index_select(0, rows), v.index_select(0, rows)) for k, v in kvs]
         x = lm.embed_tokens(completion_ids[:, :-1])  # [B, Tc-1, H]
         pos = valid.sum(-1).index_select(0, rows)[:, None] + torch.arange(tc - 1, device=x.device)
@@ -373,6 +375,17 @@ class VLM(nn.Module):
 
     def output_embedding(self) -> torch.Tensor:
         return self.language_model.lm_head.weight
+
+    # FSDP (grpo_core.fsdp): the entry points that run the model without its forward.
+    fsdp_forward_methods = ("prepare", "generate", "completion_hidden")
+
+    def fsdp_setup(self) -> list[nn.Module]:
+        """Ready the model for FSDP and return its all-gather units: one per decoder layer. Every rank must run
+        every unit alike whatever its batch holds, so the shared-prefix pass (run only when a rank's prompts share
+        an opening) is turned off, and the ViT stays in the root group (a rank whose prompts have no image does not
+        run it)."""
+        self.shared_prefix_min = 0
+        return list(self.language_model.model.layers)
 
     def set_gradient_checkpointing(self, enabled: bool) -> None:
         self.language_model.model.gradient_checkpointing = enabled

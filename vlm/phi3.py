@@ -131,7 +131,8 @@ class Phi3Model(Qwen2Model):
         if c.rope_short_factor:
             short, long = (torch.tensor(f, dtype=torch.float, device=positions.device)
                            for f in (c.rope_short_factor, c.rope_long_factor))
-            past = positions.max() + 1 > c.original_max_position_embeddings  # a tensor: no host sync while decoding
+            # A tensor, so decoding does not wait on the device; an empty call (no tokens) is short.
+            past = positions.amax() + 1 > c.original_max_position_embeddings if positions.numel() else torch.tensor(False)
             inv_freq = inv_freq / torch.where(past, long, short)
         freqs = positions[..., None].float() * inv_freq  # [B, T, D/2]
         emb = torch.cat((freqs, freqs), dim=-1)[:, None]  # [B, 1, T, D]

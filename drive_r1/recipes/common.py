@@ -203,19 +203,24 @@ def image_size_of(model: VLM) -> int:
 
 
 def finish_run(env, model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: str) -> None:
-    """Rank 0 saves the run's model and config; every rank waits for it, then the process group goes."""
+    """Rank 0 saves the run's model and config; every rank waits for it, then the process group goes. A sharded
+    model (train.fsdp) is first gathered in full onto rank 0, which every rank takes part in."""
     from grpo_core.dist import barrier, shutdown
+    from grpo_core.fsdp import full_state_dict, is_sharded
 
+    state = full_state_dict(model) if is_sharded(model) else None
     if env.is_main:
-        save_run_model(model, tok, out, resolved_toml)
+        save_run_model(model, tok, out, resolved_toml, state)
     barrier(env, "save")
     shutdown()
 
 
-def save_run_model(model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: str) -> Path:
-    """model/ (checkpoint) and config.toml (the resolved recipe config) under the run directory `out`."""
+def save_run_model(model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: str,
+                   state: dict | None = None) -> Path:
+    """model/ (checkpoint) and config.toml (the resolved recipe config) under the run directory `out`; `state`
+    overrides the model's own weights (a sharded model's, gathered)."""
     out = Path(out)
-    save_pretrained(model, tok, out / "model")
+    save_pretrained(model, tok, out / "model", state)
     from data.schema import atomic_write_text
 
     atomic_write_text(out / "config.toml", resolved_toml)

@@ -1,0 +1,200 @@
+"""`train.fsdp = true` (FSDP2 over 2 CPU ranks, gloo) trains exactly what replicated training does: GRPO steps on
+the micro VLM (rollouts, the sharded reference's KL, mu = 2 updates) and SFT steps give the weights, losses and
+grad norms of a 1-process run over the same prompts; each rank holds only its shards; a run resumed from a sharded
+checkpoint ends where a straight run does; a replicated checkpoint cannot be resumed sharded.
+
+The model runs in float64, as in test_dist_grpo.py, so that only the parallel math is compared.
+
+This file is also the torchrun worker: `python -m torch.distributed.run --nproc_per_node 2 test_fsdp.py OUT`.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+HERE = Path(__file__).resolve().parent
+
+
+class ShardablePolicy(torch.nn.Module):
+    """test_grpo_micro_vlm's ReplayPolicy (per-prompt sampling seeds, so the rank holding a prompt does not
+    matter) with the VLM's FSDP units."""
+
+    fsdp_forward_methods = ("prepare", "generate", "completion_hidden")
+
+    def __init__(self, vlm) -> None:
+        super().__init__()
+        from test_grpo_micro_vlm import ReplayPolicy
+
+        self.inner = ReplayPolicy(vlm)
+
+    def fsdp_setup(self):
+        return self.inner.vlm.fsdp_setup()
+
+    def prepare(self, prompts):
+        return self.inner.prepare(prompts)
+
+    def generate(self, ctx, group_size, params, generator=None):
+        return self.inner.generate(ctx, group_size, params, generator)
+
+    def completion_hidden(self, ctx, prompt_index, completion_ids, completion_mask):
+        return self.inner.completion_hidden(ctx, prompt_index, completion_ids, completion_mask)
+
+    def output_embedding(self):
+        return self.inner.output_embedding()
+
+
+class Stop(Exception):
+    pass
+
+
+def _grpo(env, stop_in_step: int | None = None, **kw):
+    from test_grpo_micro_vlm import build_micro, make_prompts, micro_cfg, reward_fn
+
+    from grpo_core.grpo import grpo_train
+
+    calls = {"n": 0}
+
+    def stopping_reward(prompts, comp, g):  # every rank scores once per step, so all stop in the same step
+        calls["n"] += 1
+        if calls["n"] == stop_in_step:
+            raise Stop
+        return reward_fn(prompts, comp, g)
+
+    policy = ShardablePolicy(build_micro(seed=1).double())
+    cfg = micro_cfg(**{"steps": 2, **kw})
+    hist = grpo_train(policy, make_prompts(4, seed=2, dtype=torch.float64), stopping_reward, cfg, env=env)
+    return policy, hist
+
+
+def _sft_examples():
+    g = torch.Generator().manual_seed(7)
+    from vlm import VLMPrompt
+
+    return [(VLMPrompt(torch.randint(4, 60, (int(n),), generator=g).tolist()),
+             torch.randint(4, 60, (int(m),), generator=g).tolist())
+            for n, m in zip(torch.randint(5, 12, (16,), generator=g), torch.randint(3, 9, (16,), generator=g))]
+
+
+def _sft(env, fsdp: bool):
+    from test_grpo_micro_vlm import build_micro
+
+    from grpo_core.config import SFTConfig
+    from grpo_core.sft import sft_train
+
+    model = build_micro(seed=3).double()
+    cfg = SFTConfig(steps=3, batch_size=8, micro_batch_size=3, lr=3e-3, progress=False, device="cpu", fsdp=fsdp)
+    return model, sft_train(model, _sft_examples(), cfg, env=env)
+
+
+def _save(model, hist, path, env, extra=None):
+    from grpo_core.fsdp import full_state_dict, local
+
+    state = full_state_dict(model)  # collective
+    if env.rank == 0:
+        tensors = {k: v.clone().contiguous() for k, v in state.items()}
+        tensors["loss"] = torch.tensor([h["train/loss"] for h in hist], dtype=torch.float64)
+        tensors["grad_norm"] = torch.tensor([h["train/grad_norm"] for h in hist], dtype=torch.float64)
+        save_file({**tensors, **(extra or {})}, str(path))
+    # what this rank holds: the parameters' local elements against their full sizes
+    held = sum(local(p).numel() for p in model.parameters())
+    return held, sum(p.numel() for p in model.parameters())
+
+
+def _worker(out: str) -> None:
+    torch.set_num_threads(1)
+    from grpo_core.dist import init_distributed
+
+    env = init_distributed("cpu", timeout_s=60)
+    out = Path(out)
+    policy, hist = _grpo(env, fsdp=True)
+    held, full = _save(policy, hist, out / "grpo.safetensors", env)
+    if env.rank == 0:
+        save_file({"held": torch.tensor([held]), "full": torch.tensor([full])}, str(out / "held.safetensors"))
+    model, hist = _sft(env, fsdp=True)
+    _save(model, hist, out / "sft.safetensors", env)
+    # resume: a 2-step run saves after step 1 and stops in step 2; a second run resumes it and does step 2
+    run = out / "resume"
+    try:
+        _grpo(env, stop_in_step=2, fsdp=True, out_dir=str(run), save_every=1)
+        raise AssertionError("the run did not stop")
+    except Stop:
+        pass
+    policy, hist = _grpo(env, fsdp=True, out_dir=str(run), save_every=1)
+    _save(policy, hist, out / "resumed.safetensors", env)
+    # a replicated checkpoint, then a sharded resume: refused
+    _grpo(env, out_dir=str(out / "plain"), steps=1)  # replicated
+    try:
+        _grpo(env, fsdp=True, out_dir=str(out / "plain"))
+    except ValueError as e:
+        if env.rank == 0:
+            (out / "refused.txt").write_text(str(e))
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fsdp")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE.parent), str(HERE), env.get("PYTHONPATH", "")])
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(HERE / "test_fsdp.py"), str(out)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return out
+
+
+def _compare(got: dict, model, hist, tol: float):
+    ref = model.state_dict()
+    worst = max((got[k] - ref[k]).abs().max().item() for k in ref)
+    assert worst < tol, worst
+    assert got["loss"].tolist() == pytest.approx([h["train/loss"] for h in hist], rel=1e-6)
+    assert got["grad_norm"].tolist() == pytest.approx([h["train/grad_norm"] for h in hist], rel=1e-6)
+
+
+def test_fsdp_grpo_equals_one_process_and_each_rank_holds_half(ran):
+    from test_grpo_micro_vlm import build_micro
+
+    from grpo_core.dist import DistEnv
+
+    got = load_file(str(ran / "grpo.safetensors"))
+    single, hist = _grpo(DistEnv())
+    start = ShardablePolicy(build_micro(seed=1).double()).state_dict()
+    assert max((got[k] - start[k]).abs().max().item() for k in start) > 1e-4  # it trained: not a vacuous match
+    _compare(got, single, hist, 1e-6)
+    held = load_file(str(ran / "held.safetensors"))
+    assert held["held"].item() <= 0.55 * held["full"].item()  # sharded, not replicated
+
+
+def test_fsdp_sft_equals_one_process(ran):
+    from grpo_core.dist import DistEnv
+
+    single, hist = _sft(DistEnv(), fsdp=False)
+    _compare(load_file(str(ran / "sft.safetensors")), single, hist, 1e-9)
+
+
+def test_fsdp_resume_ends_where_a_straight_run_does(ran):
+    from grpo_core.dist import DistEnv
+
+    got = load_file(str(ran / "resumed.safetensors"))
+    single, hist = _grpo(DistEnv())
+    ref = single.state_dict()
+    assert max((got[k] - ref[k]).abs().max().item() for k in ref) < 1e-6
+    assert got["loss"].tolist() == pytest.approx([hist[1]["train/loss"]], rel=1e-6)  # the resumed run's one step
+    assert "written with fsdp = False, this run has fsdp = True" in (ran / "refused.txt").read_text()
+
+
+def test_fsdp_needs_torchrun():
+    from grpo_core.dist import DistEnv
+
+    with pytest.raises(ValueError, match="train.fsdp = true shards over ranks: run under torchrun"):
+        _sft(DistEnv(), fsdp=True)
+
+
+if __name__ == "__main__":
+    _worker(sys.argv[1])
