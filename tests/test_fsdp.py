@@ -1,7 +1,8 @@
 """`train.fsdp = true` (FSDP2 over 2 CPU ranks, gloo) trains exactly what replicated training does: GRPO steps on
 the micro VLM (rollouts, the sharded reference's KL, mu = 2 updates) and SFT steps give the weights, losses and
 grad norms of a 1-process run over the same prompts; each rank holds only its shards; a run resumed from a sharded
-checkpoint ends where a straight run does; a replicated checkpoint cannot be resumed sharded.
+checkpoint (with activation checkpointing, which re-gathers each layer in backward) ends where a straight
+one-process run does; a replicated checkpoint cannot be resumed sharded.
 
 The model runs in float64, as in test_dist_grpo.py, so that only the parallel math is compared.
 
@@ -48,6 +49,9 @@ class ShardablePolicy(torch.nn.Module):
 
     def output_embedding(self):
         return self.inner.output_embedding()
+
+    def set_gradient_checkpointing(self, enabled: bool) -> None:
+        self.inner.set_gradient_checkpointing(enabled)
 
 
 class Stop(Exception):
@@ -122,11 +126,11 @@ def _worker(out: str) -> None:
     # resume: a 2-step run saves after step 1 and stops in step 2; a second run resumes it and does step 2
     run = out / "resume"
     try:
-        _grpo(env, stop_in_step=2, fsdp=True, out_dir=str(run), save_every=1)
+        _grpo(env, stop_in_step=2, fsdp=True, out_dir=str(run), save_every=1, gradient_checkpointing=True)
         raise AssertionError("the run did not stop")
     except Stop:
         pass
-    policy, hist = _grpo(env, fsdp=True, out_dir=str(run), save_every=1)
+    policy, hist = _grpo(env, fsdp=True, out_dir=str(run), save_every=1, gradient_checkpointing=True)
     _save(policy, hist, out / "resumed.safetensors", env)
     # a replicated checkpoint, then a sharded resume: refused
     _grpo(env, out_dir=str(out / "plain"), steps=1)  # replicated
