@@ -196,14 +196,14 @@ def save_checkpoint(
     save_file(rng_t, str(tmp / f"rng_rank{env.rank}.safetensors"))
     _write_json(tmp / f"rng_rank{env.rank}.json", rng_s)
     sharded = is_sharded(model)
+    opt_t, opt_meta = _optimizer_split(optimizer) if (sharded or env.is_main) else ({}, {})
     if sharded:  # every rank writes its own shards
         save_file(_local_weights(model), str(tmp / f"model_rank{env.rank}.safetensors"))
         if ref_model is not None:
             save_file(_local_weights(ref_model), str(tmp / f"ref_model_rank{env.rank}.safetensors"))
-        save_file(_optimizer_split(optimizer)[0], str(tmp / f"optimizer_rank{env.rank}.safetensors"))
+        save_file(opt_t, str(tmp / f"optimizer_rank{env.rank}.safetensors"))
     barrier(env, "checkpoint: rng written")
     if env.is_main:
-        opt_t, opt_meta = _optimizer_split(optimizer)
         if not sharded:
             save_model(model, str(tmp / "model.safetensors"))
             if ref_model is not None:
