@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .qwen2 import Qwen2Config, Qwen2ForCausalLM, Qwen2Model, RMSNorm, attend, rope_cos_sin
+from .qwen2 import Qwen2Config, Qwen2ForCausalLM, Qwen2Model, RMSNorm, attend, hf_sizes, rope_cos_sin
 
 
 @dataclass
@@ -45,12 +45,7 @@ class InternLM2Config(Qwen2Config):
         scaling = cfg.get("rope_scaling") or {}
         try:
             return cls(
-                vocab_size=cfg["vocab_size"],
-                hidden_size=cfg["hidden_size"],
-                intermediate_size=cfg["intermediate_size"],
-                num_hidden_layers=cfg["num_hidden_layers"],
-                num_attention_heads=cfg["num_attention_heads"],
-                num_key_value_heads=cfg.get("num_key_value_heads") or cfg["num_attention_heads"],
+                **hf_sizes(cfg),
                 rope_theta=float(cfg.get("rope_theta", 10000.0)),
                 rms_norm_eps=cfg.get("rms_norm_eps", 1e-6),
                 max_position_embeddings=cfg.get("max_position_embeddings", 2048),

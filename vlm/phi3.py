@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .qwen2 import Qwen2Config, Qwen2DecoderLayer, Qwen2ForCausalLM, Qwen2Model, attend
+from .qwen2 import Qwen2Config, Qwen2DecoderLayer, Qwen2ForCausalLM, Qwen2Model, attend, hf_sizes
 
 
 @dataclass
@@ -68,13 +68,7 @@ class Phi3Config(Qwen2Config):
                 attention = rope.get("attention_factor") or (
                     1.0 if factor <= 1.0 else math.sqrt(1 + math.log(factor) / math.log(orig)))
             return cls(
-                vocab_size=cfg["vocab_size"],
-                hidden_size=cfg["hidden_size"],
-                intermediate_size=cfg["intermediate_size"],
-                num_hidden_layers=cfg["num_hidden_layers"],
-                num_attention_heads=cfg["num_attention_heads"],
-                num_key_value_heads=cfg.get("num_key_value_heads") or cfg["num_attention_heads"],
-                head_dim=cfg.get("head_dim") or 0,
+                **hf_sizes(cfg),
                 rope_theta=float(rope.get("rope_theta", cfg.get("rope_theta", 10000.0))),
                 rms_norm_eps=cfg.get("rms_norm_eps", 1e-5),
                 max_position_embeddings=max_pos,

@@ -61,13 +61,7 @@ class Qwen2Config:
         theta = rope.get("rope_theta", cfg.get("rope_theta", 10000.0))
         try:
             return cls(
-                vocab_size=cfg["vocab_size"],
-                hidden_size=cfg["hidden_size"],
-                intermediate_size=cfg["intermediate_size"],
-                num_hidden_layers=cfg["num_hidden_layers"],
-                num_attention_heads=cfg["num_attention_heads"],
-                num_key_value_heads=cfg.get("num_key_value_heads", cfg["num_attention_heads"]),
-                head_dim=cfg.get("head_dim") or 0,
+                **hf_sizes(cfg),
                 rope_theta=float(theta),
                 rms_norm_eps=cfg.get("rms_norm_eps", 1e-6),
                 max_position_embeddings=cfg.get("max_position_embeddings", 32768),
@@ -76,6 +70,20 @@ class Qwen2Config:
             )
         except KeyError as e:
             raise ValueError(f"config.json: missing key {e} for a Qwen2 model") from None
+
+
+def hf_sizes(cfg: dict[str, Any]) -> dict[str, int]:
+    """The size fields of an HF decoder config.json that Qwen2, Phi-3 and InternLM2 share (a missing one raises
+    KeyError, which each from_hf names)."""
+    return {
+        "vocab_size": cfg["vocab_size"],
+        "hidden_size": cfg["hidden_size"],
+        "intermediate_size": cfg["intermediate_size"],
+        "num_hidden_layers": cfg["num_hidden_layers"],
+        "num_attention_heads": cfg["num_attention_heads"],
+        "num_key_value_heads": cfg.get("num_key_value_heads") or cfg["num_attention_heads"],
+        "head_dim": cfg.get("head_dim") or 0,
+    }
 
 
 @dataclass
