@@ -118,13 +118,20 @@ class Phi3DecoderLayer(Qwen2DecoderLayer):
 class Phi3Model(Qwen2Model):
     layer_cls = Phi3DecoderLayer
 
+    def __init__(self, cfg: Phi3Config) -> None:
+        super().__init__(cfg)
+        self._factors: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}  # made once per device
+
     def rope(self, positions: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         c = self.cfg
         d = c.head_dim
         inv_freq = 1.0 / (c.rope_theta ** (torch.arange(0, d, 2, dtype=torch.float, device=positions.device) / d))
         if c.rope_short_factor:
-            short, long = (torch.tensor(f, dtype=torch.float, device=positions.device)
-                           for f in (c.rope_short_factor, c.rope_long_factor))
+            dev = positions.device
+            if dev not in self._factors:
+                self._factors[dev] = tuple(torch.tensor(f, dtype=torch.float, device=dev)
+                                           for f in (c.rope_short_factor, c.rope_long_factor))
+            short, long = self._factors[dev]
             # A tensor, so decoding does not wait on the device; an empty call (no tokens) is short.
             past = positions.amax() + 1 > c.original_max_position_embeddings if positions.numel() else torch.tensor(False)
             inv_freq = inv_freq / torch.where(past, long, short)
