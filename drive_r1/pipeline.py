@@ -58,6 +58,7 @@ class PipelineConfig:
     bf16: bool = True  # generate under bfloat16 autocast in fast-slow and eval (AMX CPUs: about 2x faster)
     parallel: int = 2  # independent single-process steps run side by side, one thread each (1 = one by one)
     viz_samples: int = 4  # sample pictures written by the demo
+    fsdp: bool = False  # with NPROC >= 2, every SFT and GRPO step after stage 0 shards its model (train.fsdp)
     seed: int = 0  # every training step's train.seed (data order, sampling) and the fresh model's model.init_seed;
     # the world (data.seed) stays, so runs with different seeds are scored on the same val scenes
 
@@ -74,6 +75,8 @@ class Pipeline:
         except ConfigError as e:
             raise SystemExit(f"pipeline: {e}") from None
         self.parallel = max(1, self.cfg.parallel)
+        if self.cfg.fsdp and nproc < 2:
+            raise SystemExit("pipeline: fsdp = true shards over ranks: run with NPROC=2 or more")
         self.timings_path = runs / "timings.json"
         self.timings = json.loads(self.timings_path.read_text()) if self.timings_path.is_file() else {}
 
@@ -128,6 +131,8 @@ class Pipeline:
         sets = [f"train.seed={self.cfg.seed}", f"model.init_seed={self.cfg.seed}"] + list(sets)
         if kind == "sft" and name != "stage0":
             sets = sets + self.frozen
+        if self.cfg.fsdp and name != "stage0":  # stage 0 trains the ViT's detectors, which have no FSDP path
+            sets = sets + ["train.fsdp=true"]
         for s in sets:
             args += ["--set", s]
         return name, args

@@ -128,3 +128,13 @@ def test_every_preset_file_loads(preset):
     for name, cls in (("stage1_qa", SFTRecipe), ("nocot", SFTRecipe), ("stage2", SFTRecipe), ("grpo", GRPORecipe)):
         load_config(cls, p.configs / f"{name}.toml")
     assert load_config(SFTRecipe, p.configs / "stage0_vision.toml").stage == "vision"
+
+
+def test_fsdp_shards_every_training_step_but_stage0(tmp_path):
+    p = Pipeline("micro", tmp_path, 2, ["fsdp=true", "vision_pretrain=true"])
+    args = {n: p._train_args(n, k, "stage1_qa.toml", [])[1] for n, k in (("stage0", "sft"), ("stage1", "sft"),
+                                                                       ("grpo", "grpo"))}
+    assert "train.fsdp=true" not in args["stage0"]
+    assert "train.fsdp=true" in args["stage1"] and "train.fsdp=true" in args["grpo"]
+    with pytest.raises(SystemExit, match="fsdp = true shards over ranks: run with NPROC=2 or more"):
+        Pipeline("micro", tmp_path, 1, ["fsdp=true"])
