@@ -264,7 +264,6 @@ def load_checkpoint(
             _load_local_weights(m, load_file(str(f)), f)
         else:
             load_model(m, str(f), strict=True, device=str(device))
-    suffix = f"_rank{env.rank}" if doc.get("fsdp") else ""
     opt_file = path / f"optimizer{suffix}.safetensors"
     optimizer.load_state_dict(_optimizer_join(load_file(str(opt_file)), doc["optimizer"], optimizer))
     scheduler.load_state_dict(doc["scheduler"])

@@ -83,14 +83,15 @@ def gathered(model: Any) -> Iterator[None]:
     fsdp_module = _api()[0]
     units = [m for m in model.modules() if isinstance(m, fsdp_module)]
     for m in units:
-        m.set_reshard_after_forward(False)
+        m.set_reshard_after_forward(False, recurse=False)
         m.unshard()
     try:
         yield
     finally:
         for m in units:
             m.reshard()
-            m.set_reshard_after_forward(m is not model)  # the root keeps its own default: no reshard after forward
+            # back to fully_shard's defaults: a unit reshards after its forward, the root does not
+            m.set_reshard_after_forward(m is not model, recurse=False)
 
 
 def full_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
