@@ -34,7 +34,7 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda | npu
     dist_timeout_s: float = 600.0  # process-group timeout: a dead or stuck rank fails the others after this
     grad_bucket_mb: float = 25.0  # flat all-reduce bucket size
-    fsdp: bool = False  # shard params, grads and optimizer state over the ranks (FSDP2, grpo_core/fsdp.py); false = replicated
+    fsdp: bool = False  # shard params, grads and optimizer state over the ranks (FSDP2, grpo_core/fsdp.py)
     # checkpoints, logging, guard
     out_dir: str = ""  # run directory (metrics.jsonl, config.json, checkpoints/); "" writes nothing
     save_every: int = 0  # checkpoint every N steps (and at the end); 0 = only at the end when out_dir is set

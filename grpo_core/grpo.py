@@ -169,7 +169,8 @@ def grpo_train(
     ref = None
     if cfg.beta != 0.0:
         # Sharded, the reference is a copy of its own (FSDP gives each module its own sharded parameters).
-        ref = ref_policy if ref_policy is not None else (copy.deepcopy(policy) if cfg.fsdp else frozen_shared_copy(policy))
+        copy_of = copy.deepcopy if cfg.fsdp else frozen_shared_copy
+        ref = ref_policy if ref_policy is not None else copy_of(policy)
         ref.requires_grad_(False).eval()
     if cfg.fsdp:
         check_even(cfg.prompts_per_step, env, "train.prompts_per_step")

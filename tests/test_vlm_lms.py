@@ -336,7 +336,8 @@ def test_released_sizes_give_the_published_parameter_counts(which):
     from vlm.model import LM_CLASSES
 
     llm, published = RELEASED_LMS[which]
-    cfg = VLMConfig(lm=LM_CLASSES[llm["architectures"][0]][0].from_hf(llm), vision=InternViTConfig.from_internvl(VIT_300M))
+    lm = LM_CLASSES[llm["architectures"][0]][0].from_hf(llm)
+    cfg = VLMConfig(lm=lm, vision=InternViTConfig.from_internvl(VIT_300M))
     with torch.device("meta"):
         n = sum(p.numel() for p in VLM(cfg).parameters())
     assert abs(n / published - 1) < 0.015, (which, n)

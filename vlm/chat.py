@@ -72,7 +72,8 @@ def encode_chat(
     tok: Tokenizer, messages: Sequence[Message], image_tokens: int | Sequence[int] = 0
 ) -> tuple[list[int], list[bool]]:
     """Token ids of a whole conversation and the assistant-span mask SFT trains on: True on each assistant
-    message's content tokens and its closing end token (<|im_end|> in chatml), False on headers, system and user turns.
+    message's content tokens and its closing end token (<|im_end|> in chatml), False on headers, system and user
+    turns.
 
     image_tokens: <IMG_CONTEXT> count per `<image>` placeholder (one int for all, or one per image in order).
     """

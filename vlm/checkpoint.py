@@ -57,7 +57,8 @@ def read_config(path: Path) -> tuple[VLMConfig, str]:
         if template not in INTERNVL_TEMPLATES:
             raise ValueError(f"{path}: template {template!r} is not supported (only {', '.join(INTERNVL_TEMPLATES)})")
         vision = InternViTConfig.from_internvl(raw.get("vision_config", {}))
-        return VLMConfig(lm=LM_CLASSES[llm_arch][0].from_hf(llm), vision=vision, chat_template=INTERNVL_TEMPLATES[template],
+        lm = LM_CLASSES[llm_arch][0].from_hf(llm)
+        return VLMConfig(lm=lm, vision=vision, chat_template=INTERNVL_TEMPLATES[template],
                          downsample_ratio=raw.get("downsample_ratio", 0.5)), ""
     raise ValueError(
         f"{path}: unknown architecture {arch!r}; expected {ARCHITECTURE!r}, 'Qwen2ForCausalLM', 'Phi3ForCausalLM' or "

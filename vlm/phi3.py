@@ -133,7 +133,8 @@ class Phi3Model(Qwen2Model):
                                            for f in (c.rope_short_factor, c.rope_long_factor))
             short, long = self._factors[dev]
             # A tensor, so decoding does not wait on the device; an empty call (no tokens) is short.
-            past = positions.amax() + 1 > c.original_max_position_embeddings if positions.numel() else torch.tensor(False)
+            orig = c.original_max_position_embeddings
+            past = positions.amax() + 1 > orig if positions.numel() else torch.tensor(False, device=dev)
             inv_freq = inv_freq / torch.where(past, long, short)
         freqs = positions[..., None].float() * inv_freq  # [B, T, D/2]
         emb = torch.cat((freqs, freqs), dim=-1)[:, None]  # [B, 1, T, D]
