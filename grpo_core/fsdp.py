@@ -15,7 +15,8 @@ evenly (`check_even`), and the no-grad passes run with every unit gathered. The 
   * Checkpoints hold each rank's shards (`grpo_core.checkpoint`); the finished model is gathered in full
     (`full_state_dict`) for `save_pretrained`.
 
-Mixed precision stays the engine's autocast (parameters are gathered in their own dtype).
+Under `train.bf16` (where the device has native bf16) parameters are gathered and computed in bf16 and gradients
+reduced in fp32; the sharded master weights stay fp32. Otherwise they are gathered in their own dtype.
 """
 
 from __future__ import annotations
@@ -46,10 +47,15 @@ def check_even(n: int, env: DistEnv, key: str) -> None:
                          "every rank runs the same passes")
 
 
-def shard(model: nn.Module, env: DistEnv) -> nn.Module:
+def shard(model: nn.Module, env: DistEnv, param_dtype: torch.dtype | None = None) -> nn.Module:
     """fully_shard `model` in place: each unit `model.fsdp_setup()` returns, then the root. Every rank must hold the
-    same weights first; rank 0's are broadcast before sharding to make sure."""
+    same weights first; rank 0's are broadcast before sharding to make sure.
+
+    param_dtype (bf16 under `train.bf16` where the device has it): parameters are gathered and computed in it and
+    gradients reduced in fp32 (FSDP's MixedPrecisionPolicy), halving the all-gather volume; the sharded master
+    weights and the optimizer stay fp32. None: gathered in their own dtype."""
     fsdp_module, fully_shard, register = _api()
+    from torch.distributed.fsdp import MixedPrecisionPolicy
     if not env.distributed:
         raise ValueError("train.fsdp = true shards over ranks: run under torchrun with 2 or more processes")
     if not hasattr(model, "fsdp_setup"):
@@ -60,9 +66,12 @@ def shard(model: nn.Module, env: DistEnv) -> nn.Module:
 
     broadcast_params(env, [t.data for t in model.state_dict().values()])
     mesh = init_device_mesh(env.device.type, (env.world_size,))
+    # Inputs are left as they are: FSDP would otherwise rebuild the policy's context objects to cast their floats.
+    mp = MixedPrecisionPolicy(param_dtype=param_dtype, reduce_dtype=torch.float32 if param_dtype else None,
+                              cast_forward_inputs=False)
     for unit in model.fsdp_setup():
-        fully_shard(unit, mesh=mesh)
-    fully_shard(model, mesh=mesh)
+        fully_shard(unit, mesh=mesh, mp_policy=mp)
+    fully_shard(model, mesh=mesh, mp_policy=mp)
     model.set_reduce_scatter_unused_params(True)  # a root parameter one rank did not use (the ViT) sends zeros
     for m in model.modules():
         if isinstance(m, fsdp_module):

@@ -27,6 +27,7 @@ from grpo_core.train_common import (
     autocast,
     build_optimizer,
     build_scheduler,
+    fsdp_param_dtype,
     guarded_update,
     maybe_save,
     micro_slices,
@@ -176,9 +177,9 @@ def grpo_train(
         check_even(cfg.prompts_per_step, env, "train.prompts_per_step")
         if cfg.drop_zero_std_groups:
             raise ValueError("train.fsdp = true cannot drop zero-std groups: the ranks would run different passes")
-        shard(policy, env)
+        shard(policy, env, fsdp_param_dtype(cfg, device))
         if ref is not None:
-            shard(ref, env)
+            shard(ref, env, fsdp_param_dtype(cfg, device))
     params = trainable_params(policy)
     optimizer = build_optimizer(policy, cfg)
     scheduler = build_scheduler(optimizer, cfg, cfg.steps * cfg.mu)

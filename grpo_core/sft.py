@@ -27,6 +27,7 @@ from grpo_core.train_common import (
     autocast,
     build_optimizer,
     build_scheduler,
+    fsdp_param_dtype,
     guarded_update,
     maybe_save,
     micro_slices,
@@ -91,7 +92,7 @@ def sft_train(
     env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
     if cfg.fsdp:
         check_even(cfg.batch_size, env, "train.batch_size")
-        shard(policy, env)
+        shard(policy, env, fsdp_param_dtype(cfg, local(policy.output_embedding()).device))
     device = local(policy.output_embedding()).device
     if hasattr(policy, "set_gradient_checkpointing"):
         policy.set_gradient_checkpointing(cfg.gradient_checkpointing)

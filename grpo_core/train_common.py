@@ -133,6 +133,11 @@ def _warn_no_bf16(device_type: str) -> None:
           file=sys.stderr)
 
 
+def fsdp_param_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | None:
+    """The dtype FSDP gathers parameters in: bf16 when the run computes in bf16 (`autocast` would), else None."""
+    return torch.bfloat16 if cfg.bf16 and bf16_native(device.type) else None
+
+
 def autocast(device: torch.device, enabled: bool):
     """bf16 autocast on the device's type (cpu, cuda, npu); a no-op context when disabled, and when the device has
     no native bf16 (`bf16_native`; a note on stderr says so once per process)."""

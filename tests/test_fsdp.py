@@ -86,15 +86,25 @@ def _sft_examples():
             for n, m in zip(torch.randint(5, 12, (16,), generator=g), torch.randint(3, 9, (16,), generator=g))]
 
 
-def _sft(env, fsdp: bool):
+def _sft(env, fsdp: bool, bf16: bool = False):
     from test_grpo_micro_vlm import build_micro
 
     from grpo_core.config import SFTConfig
     from grpo_core.sft import sft_train
 
-    model = build_micro(seed=3).double()
-    cfg = SFTConfig(steps=3, batch_size=8, micro_batch_size=3, lr=3e-3, progress=False, device="cpu", fsdp=fsdp)
+    model = build_micro(seed=3)
+    model = model if bf16 else model.double()  # bf16 runs keep fp32 master weights
+    cfg = SFTConfig(steps=3, batch_size=8, micro_batch_size=3, lr=3e-3, progress=False, device="cpu", fsdp=fsdp,
+                    bf16=bf16)
     return model, sft_train(model, _sft_examples(), cfg, env=env)
+
+
+def _native_bf16():
+    """bf16 as if this CPU had it natively (the engine otherwise runs fp32 here), for the mixed-precision path; in
+    the torchrun worker only (a test uses monkeypatch)."""
+    import grpo_core.train_common as tc
+
+    tc.bf16_native = lambda device_type: True
 
 
 def _save(model, hist, path, env, extra=None):
@@ -123,6 +133,16 @@ def _worker(out: str) -> None:
         save_file({"held": torch.tensor([held]), "full": torch.tensor([full])}, str(out / "held.safetensors"))
     model, hist = _sft(env, fsdp=True)
     _save(model, hist, out / "sft.safetensors", env)
+    # bf16: parameters gathered in bf16, the sharded master weights fp32
+    _native_bf16()
+    model, hist = _sft(env, fsdp=True, bf16=True)
+    from grpo_core.fsdp import gathered, local
+
+    with gathered(model):
+        gathered_dtype = model.language_model.model.layers[0].mlp.up_proj.weight.dtype
+    master = local(model.language_model.model.layers[0].mlp.up_proj.weight).dtype
+    _save(model, hist, out / "sft_bf16.safetensors", env,
+          {"dtypes": torch.tensor([gathered_dtype == torch.bfloat16, master == torch.float32])})
     # resume: a 2-step run saves after step 1 and stops in step 2; a second run resumes it and does step 2
     run = out / "resume"
     try:
@@ -180,6 +200,21 @@ def test_fsdp_sft_equals_one_process(ran):
 
     single, hist = _sft(DistEnv(), fsdp=False)
     _compare(load_file(str(ran / "sft.safetensors")), single, hist, 1e-9)
+
+
+def test_fsdp_bf16_gathers_bf16_and_trains_like_autocast(ran, monkeypatch):
+    """Under train.bf16 the sharded run gathers bf16 parameters (master weights fp32) and its losses follow a
+    one-process bf16-autocast run to bf16's precision."""
+    from grpo_core.dist import DistEnv
+
+    got = load_file(str(ran / "sft_bf16.safetensors"))
+    assert got["dtypes"].tolist() == [True, True]
+    monkeypatch.setattr("grpo_core.train_common.bf16_native", lambda device_type: True)  # this process only
+    single, hist = _sft(DistEnv(), fsdp=False, bf16=True)
+    assert got["loss"].tolist() == pytest.approx([h["train/loss"] for h in hist], rel=2e-2)
+    assert got["loss"][0] > got["loss"][-1]  # it learns
+    fp32 = load_file(str(ran / "sft.safetensors"))["loss"]
+    assert (got["loss"] - fp32.float()).abs().max() > 0  # bf16 really computed something else than fp64
 
 
 def test_fsdp_resume_ends_where_a_straight_run_does(ran):
