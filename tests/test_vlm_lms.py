@@ -342,3 +342,29 @@ def test_released_sizes_give_the_published_parameter_counts(which):
         n = sum(p.numel() for p in VLM(cfg).parameters())
     assert abs(n / published - 1) < 0.015, (which, n)
     assert cfg.image_tokens_per_image == 256
+
+
+def test_sharded_checkpoint_with_an_index_loads(tmp_path):
+    """The hub's layout for large checkpoints (InternVL2-4B's): model-0000k-of-0000n.safetensors and
+    model.safetensors.index.json. A missing shard or a broken index is one clear error."""
+    from safetensors.torch import load_file
+
+    src = internvl_dir(tmp_path, phi3_llm_config(96), "phi3-chat")
+    full = load_file(str(tmp_path / "model.safetensors"))
+    (tmp_path / "model.safetensors").unlink()
+    keys = sorted(full)
+    names = ["model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors"]
+    halves = [keys[: len(keys) // 2], keys[len(keys) // 2 :]]
+    for name, part in zip(names, halves):
+        save_file({k: full[k] for k in part}, str(tmp_path / name))
+    index = {"metadata": {"total_size": 0}, "weight_map": {k: n for n, part in zip(names, halves) for k in part}}
+    (tmp_path / "model.safetensors.index.json").write_text(json.dumps(index))
+    loaded = load_model(tmp_path)
+    for k, v in src.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k
+    (tmp_path / names[1]).rename(tmp_path / "elsewhere.safetensors")
+    with pytest.raises(FileNotFoundError, match="names model-00002-of-00002.safetensors, which is missing"):
+        load_model(tmp_path)
+    (tmp_path / "model.safetensors.index.json").write_text("{not json")
+    with pytest.raises(ValueError, match="model.safetensors.index.json: not a safetensors index"):
+        load_model(tmp_path)

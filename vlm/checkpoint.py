@@ -69,9 +69,15 @@ def read_config(path: Path) -> tuple[VLMConfig, str]:
 def _read_tensors(d: Path) -> dict[str, torch.Tensor]:
     if (d / WEIGHTS).is_file():
         files = [d / WEIGHTS]
-    elif (d / INDEX).is_file():
-        weight_map = json.loads((d / INDEX).read_text()).get("weight_map", {})
+    elif (d / INDEX).is_file():  # sharded, as the hub publishes large checkpoints
+        try:
+            weight_map = json.loads((d / INDEX).read_text()).get("weight_map", {})
+        except (json.JSONDecodeError, AttributeError) as e:
+            raise ValueError(f"{d / INDEX}: not a safetensors index ({e})") from None
         files = [d / f for f in sorted(set(weight_map.values()))]
+        for f in files:
+            if not f.is_file():
+                raise FileNotFoundError(f"{d / INDEX}: names {f.name}, which is missing")
     else:
         raise FileNotFoundError(f"{d}: no {WEIGHTS} (or {INDEX})")
     out: dict[str, torch.Tensor] = {}
