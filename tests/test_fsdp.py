@@ -58,7 +58,7 @@ class Stop(Exception):
     pass
 
 
-def _grpo(env, stop_in_step: int | None = None, **kw):
+def _grpo(env, stop_in_step: int | None = None, frozen_vit: bool = False, **kw):
     from test_grpo_micro_vlm import build_micro, make_prompts, micro_cfg, reward_fn
 
     from grpo_core.grpo import grpo_train
@@ -71,7 +71,11 @@ def _grpo(env, stop_in_step: int | None = None, **kw):
             raise Stop
         return reward_fn(prompts, comp, g)
 
-    policy = ShardablePolicy(build_micro(seed=1).double())
+    vlm = build_micro(seed=1).double()
+    if frozen_vit:
+        vlm.vision_model.requires_grad_(False)
+        vlm.mlp1.requires_grad_(False)
+    policy = ShardablePolicy(vlm)
     cfg = micro_cfg(**{"steps": 2, **kw})
     hist = grpo_train(policy, make_prompts(4, seed=2, dtype=torch.float64), stopping_reward, cfg, env=env)
     return policy, hist
@@ -152,6 +156,22 @@ def _worker(out: str) -> None:
         pass
     policy, hist = _grpo(env, fsdp=True, out_dir=str(run), save_every=1, gradient_checkpointing=True)
     _save(policy, hist, out / "resumed.safetensors", env)
+    # a frozen ViT's features are cached across the step's passes, as without FSDP: the ViT runs for the rollout's
+    # prompts and once more for the reference (a copy with its own encoder under FSDP), not in every pass
+    from vlm import VLM
+
+    calls = {"n": 0}
+    vit = VLM.vit_features
+
+    def counted(self, pixels):
+        calls["n"] += 1
+        return vit(self, pixels)
+
+    VLM.vit_features = counted
+    _grpo(env, fsdp=True, frozen_vit=True)
+    VLM.vit_features = vit
+    if env.rank == 0:
+        save_file({"vit_calls": torch.tensor([calls["n"]])}, str(out / "vit_calls.safetensors"))
     # a replicated checkpoint, then a sharded resume: refused
     _grpo(env, out_dir=str(out / "plain"), steps=1)  # replicated
     try:
@@ -226,6 +246,11 @@ def test_fsdp_resume_ends_where_a_straight_run_does(ran):
     assert max((got[k] - ref[k]).abs().max().item() for k in ref) < 1e-6
     assert got["loss"].tolist() == pytest.approx([hist[1]["train/loss"]], rel=1e-6)  # the resumed run's one step
     assert "written with fsdp = False, this run has fsdp = True" in (ran / "refused.txt").read_text()
+
+
+def test_fsdp_frozen_vit_features_are_reused(ran):
+    calls = int(load_file(str(ran / "vit_calls.safetensors"))["vit_calls"])
+    assert 1 <= calls <= 2 * 2, calls  # 2 steps: at most the rollout's prompts and the reference, per step
 
 
 def test_fsdp_needs_torchrun():

@@ -262,9 +262,9 @@ class VLM(nn.Module):
         weight (None for a text-only model)."""
         if self.vision_model is None:
             return None
-        # A sharded (FSDP) parameter's own storage is its local shard.
-        return hash(tuple((p.to_local() if hasattr(p, "to_local") else p).data_ptr()
-                          for p in self.vision_model.parameters()))
+        if self._sharded:  # FSDP frees and re-allocates the gathered weights; the encoder module itself stays
+            return id(self.vision_model)
+        return hash(tuple(p.data_ptr() for p in self.vision_model.parameters()))
 
     @staticmethod
     def _has_images(ctx: VLMContext, i: int) -> bool:
@@ -379,12 +379,16 @@ class VLM(nn.Module):
     # FSDP (grpo_core.fsdp): the entry points that run the model without its forward.
     fsdp_forward_methods = ("prepare", "generate", "completion_hidden")
 
+    _sharded = False  # set by fsdp_setup
+
     def fsdp_setup(self) -> list[nn.Module]:
         """Ready the model for FSDP and return its all-gather units: one per decoder layer. Every rank must run
         every unit alike whatever its batch holds, so the shared-prefix pass (run only when a rank's prompts share
         an opening) is turned off, and the ViT stays in the root group (a rank whose prompts have no image does not
-        run it)."""
+        run it). The ViT feature cache is then keyed by the encoder module: the gathered weights' storage changes
+        from one gather to the next (and a sharded reference is a copy with its own encoder)."""
         self.shared_prefix_min = 0
+        self._sharded = True
         return list(self.language_model.model.layers)
 
     def set_gradient_checkpointing(self, enabled: bool) -> None:
