@@ -23,43 +23,12 @@ from safetensors.torch import load_file, save_file
 HERE = Path(__file__).resolve().parent
 
 
-class ShardablePolicy(torch.nn.Module):
-    """test_grpo_micro_vlm's ReplayPolicy (per-prompt sampling seeds, so the rank holding a prompt does not
-    matter) with the VLM's FSDP units."""
-
-    fsdp_forward_methods = ("prepare", "generate", "completion_hidden")
-
-    def __init__(self, vlm) -> None:
-        super().__init__()
-        from test_grpo_micro_vlm import ReplayPolicy
-
-        self.inner = ReplayPolicy(vlm)
-
-    def fsdp_setup(self):
-        return self.inner.vlm.fsdp_setup()
-
-    def prepare(self, prompts):
-        return self.inner.prepare(prompts)
-
-    def generate(self, ctx, group_size, params, generator=None):
-        return self.inner.generate(ctx, group_size, params, generator)
-
-    def completion_hidden(self, ctx, prompt_index, completion_ids, completion_mask):
-        return self.inner.completion_hidden(ctx, prompt_index, completion_ids, completion_mask)
-
-    def output_embedding(self):
-        return self.inner.output_embedding()
-
-    def set_gradient_checkpointing(self, enabled: bool) -> None:
-        self.inner.set_gradient_checkpointing(enabled)
-
-
 class Stop(Exception):
     pass
 
 
 def _grpo(env, stop_in_step: int | None = None, frozen_vit: bool = False, **kw):
-    from test_grpo_micro_vlm import build_micro, make_prompts, micro_cfg, reward_fn
+    from test_grpo_micro_vlm import ReplayPolicy, build_micro, make_prompts, micro_cfg, reward_fn
 
     from grpo_core.grpo import grpo_train
 
@@ -75,7 +44,7 @@ def _grpo(env, stop_in_step: int | None = None, frozen_vit: bool = False, **kw):
     if frozen_vit:
         vlm.vision_model.requires_grad_(False)
         vlm.mlp1.requires_grad_(False)
-    policy = ShardablePolicy(vlm)
+    policy = ReplayPolicy(vlm)  # per-prompt sampling seeds: which rank holds a prompt does not matter
     cfg = micro_cfg(**{"steps": 2, **kw})
     hist = grpo_train(policy, make_prompts(4, seed=2, dtype=torch.float64), stopping_reward, cfg, env=env)
     return policy, hist
@@ -202,13 +171,13 @@ def _compare(got: dict, model, hist, tol: float):
 
 
 def test_fsdp_grpo_equals_one_process_and_each_rank_holds_half(ran):
-    from test_grpo_micro_vlm import build_micro
+    from test_grpo_micro_vlm import ReplayPolicy, build_micro
 
     from grpo_core.dist import DistEnv
 
     got = load_file(str(ran / "grpo.safetensors"))
     single, hist = _grpo(DistEnv())
-    start = ShardablePolicy(build_micro(seed=1).double()).state_dict()
+    start = ReplayPolicy(build_micro(seed=1).double()).state_dict()
     assert max((got[k] - start[k]).abs().max().item() for k in start) > 1e-4  # it trained: not a vacuous match
     _compare(got, single, hist, 1e-6)
     held = load_file(str(ran / "held.safetensors"))

@@ -74,6 +74,12 @@ class ReplayPolicy(nn.Module):
     def set_gradient_checkpointing(self, enabled: bool) -> None:
         self.vlm.set_gradient_checkpointing(enabled)
 
+    # FSDP (tests/test_fsdp.py): the VLM's units, and these entry points registered as forward methods
+    fsdp_forward_methods = ("prepare", "generate", "completion_hidden")
+
+    def fsdp_setup(self):
+        return self.vlm.fsdp_setup()
+
 
 def reward_fn(prompts, comp: Completions, group_size: int):
     """Deterministic in the tokens: share of even ids, plus a bonus for stopping."""

@@ -259,7 +259,7 @@ class VLM(nn.Module):
 
     def vision_key(self) -> int | None:
         """Identifies this model's vision weights: equal for two models whose encoders share the storage of every
-        weight (None for a text-only model)."""
+        weight; under FSDP, the encoder module itself (None for a text-only model)."""
         if self.vision_model is None:
             return None
         if self._sharded:  # FSDP frees and re-allocates the gathered weights; the encoder module itself stays
