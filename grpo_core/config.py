@@ -59,6 +59,10 @@ class GRPOConfig(TrainConfig):
     mu: int = 1  # optimizer updates per rollout batch (PPO epochs); 1 = on-policy, ratio exactly 1
     max_new_tokens: int = 256
     temperature: float = 0.9  # sampling and log-prob temperature (ms-swift default)
+    # With a grammar (grpo_train's `grammar`): the sampling and log-prob temperature of the tokens drawn inside its
+    # constrained block (every state but free text). Lower than `temperature`, the block is sampled nearer its
+    # greedy choice while the free text around it explores as before. None = `temperature` everywhere.
+    grammar_temperature: float | None = None
     top_p: float = 1.0
     top_k: int = 0
     stop_token_ids: tuple[int, ...] = ()
@@ -96,6 +100,8 @@ class GRPOConfig(TrainConfig):
             raise ValueError(f"config key 'scale_rewards' must be one of {SCALE_REWARDS}, got {self.scale_rewards!r}")
         if self.temperature <= 0 or self.epsilon < 0 or self.eps_high < 0 or self.beta < 0:
             raise ValueError("config keys 'temperature' must be > 0 and 'epsilon', 'epsilon_high', 'beta' >= 0")
+        if self.grammar_temperature is not None and not self.grammar_temperature > 0:
+            raise ValueError(f"config key 'grammar_temperature' must be > 0, got {self.grammar_temperature}")
 
 
 @dataclass

@@ -63,7 +63,7 @@ def _no_grad_logprobs(model: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig) ->
         for sl in micro_slices(b.ids.shape[0], rows_per_micro(cfg)):
             out[sl] = policy_logprobs(
                 model, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk,
-                b.allowed, None if b.states is None else b.states[sl]
+                b.allowed, None if b.states is None else b.states[sl], cfg.grammar_temperature
             )[0]
     return out
 
@@ -85,7 +85,7 @@ def grpo_update(policy: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig, denom: 
         with autocast(device, cfg.bf16):
             logp, entropy = policy_logprobs(
                 policy, ctx, b.prompt_index[sl], b.ids[sl], b.gen_mask[sl], cfg.temperature, cfg.logprob_chunk,
-                b.allowed, None if b.states is None else b.states[sl]
+                b.allowed, None if b.states is None else b.states[sl], cfg.grammar_temperature
             )
         # mu == 1: the rollout policy is the current one, so old = logp.detach() and the ratio is exactly 1.
         old = logp.detach() if b.old_logp is None else b.old_logp[sl]
@@ -152,6 +152,7 @@ def grpo_train(
     deep copy of the policy at start).
     grammar: a token automaton (`SamplingParams.grammar`): rollouts are drawn under it, and the policy, old and
     reference log-probs, the ratio and the KL are all those of the masked policies. None: the plain policy.
+    With `cfg.grammar_temperature`, every pass uses that temperature on the tokens drawn inside the grammar's block.
     kl_weight_fn(ids [B, Tc], gen_mask [B, Tc]) -> [B, Tc] float: a per-token weight on the KL term (beta * w * k3),
     computed once per rollout. drive-r1 weighs up the token that chooses the CoT mode. None: 1 everywhere.
     eval_fn(policy) -> {name: float}: a held-out check, run under no_grad in eval mode (and the step's autocast)
@@ -161,6 +162,9 @@ def grpo_train(
     Returns the per-step metrics (reduced over ranks; identical on every rank).
     """
     cfg.validate()
+    if cfg.grammar_temperature is not None and grammar is None:
+        raise ValueError("config key 'grammar_temperature' is the temperature inside a grammar's block, and this run "
+                         "has no grammar (drive-r1: constrain_trajectory = true)")
     env = env or init_distributed(cfg.device, cfg.dist_timeout_s)
     device = local(policy.output_embedding()).device
     if cfg.gradient_checkpointing and not hasattr(policy, "set_gradient_checkpointing"):

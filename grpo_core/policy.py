@@ -23,6 +23,9 @@ class SamplingParams:
     # A token automaton the policy's generate masks every row by (`vlm.grammar.TokenGrammar`: `allowed` [S, V] bool
     # and `states(ids)` [B, Tc] long). grpo_core then computes every log-prob under the same mask.
     grammar: Any = None
+    # With a grammar: the temperature of tokens drawn in any of its states but free text (state 0), in sampling and
+    # in every log-prob. None = `temperature` everywhere.
+    grammar_temperature: float | None = None
 
 
 @dataclass

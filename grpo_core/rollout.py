@@ -58,9 +58,11 @@ def policy_logprobs(
     chunk: int,
     allowed: torch.Tensor | None = None,  # [S, V] bool
     states: torch.Tensor | None = None,  # [b, Tc] long
+    grammar_temperature: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-token log-probs and entropies [b, Tc] of `ids` under the policy at `temperature`; 0 off the mask.
-    With `allowed` and `states` (a grammar's), under the policy masked by it, the one the rollout sampled from.
+    With `allowed` and `states` (a grammar's), under the policy masked by it, the one the rollout sampled from;
+    with `grammar_temperature` too, at that temperature where a token's state is not free text (state 0).
 
     Columns after the last generated token of these rows are never run through the model.
     """
@@ -68,7 +70,12 @@ def policy_logprobs(
     t = int(cols.max()) + 1 if cols.numel() else 1  # no generated token at all still runs (all ranks run alike)
     hidden = policy.completion_hidden(ctx, prompt_index, ids[:, :t], gen_mask[:, :t])  # [b, t, H]
     weight = policy.output_embedding()  # read after the pass: under FSDP it is gathered only then
-    lp, ent = completion_logprobs(hidden, weight, ids[:, :t], gen_mask[:, :t], temperature, chunk, allowed,
+    temp: float | torch.Tensor = temperature
+    if grammar_temperature is not None:
+        if states is None:
+            raise ValueError("grammar_temperature is the temperature inside a grammar's block; it needs its states")
+        temp = torch.where(states[:, :t] != 0, grammar_temperature, temperature)  # [b, t]
+    lp, ent = completion_logprobs(hidden, weight, ids[:, :t], gen_mask[:, :t], temp, chunk, allowed,
                                   None if states is None else states[:, :t])
     if t == ids.shape[1]:
         return lp, ent
@@ -102,6 +109,7 @@ def rollout(
         top_k=cfg.top_k,
         stop_token_ids=tuple(cfg.stop_token_ids),
         grammar=grammar,
+        grammar_temperature=cfg.grammar_temperature,
     )
     comp = policy.generate(ctx, g, params, gen)
     n = len(prompts) * g

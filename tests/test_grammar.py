@@ -160,6 +160,43 @@ def test_grpo_log_probs_of_a_constrained_rollout_are_the_samplers():
     assert (plain[out.mask] - out.logprobs[out.mask]).abs().max().item() > 0.1  # the mask matters
 
 
+def test_grammar_temperature_samples_the_block_cooler_and_its_log_probs_are_recomputed():
+    # grammar_temperature: the block is drawn at its own temperature and the engine recomputes exactly those
+    # log-probs. Near 0 every block token is the masked argmax (log-prob ~ 0); the free text keeps its temperature.
+    from grpo_core.rollout import policy_logprobs
+
+    model, tok = _model(1)
+    g = tokenizer_grammar(tok)
+    open_id = tok.token_id(TRAJ_OPEN)
+    g.allowed[FREE] = False  # test only: free text of a few words, then the block (a random model rarely opens it)
+    g.allowed[FREE, [open_id, 40, 41, 42, 43]] = True
+    ids = encode_prompt(tok, [{"role": "user", "content": "plan the next three seconds"}], 0)
+    ctx = model.prepare([VLMPrompt(ids, None), VLMPrompt(ids[:-2], None)])
+    prompt_index = torch.arange(2).repeat_interleave(4)
+    stops = stop_token_ids(tok)
+    in_block = {}
+    for block_t in (None, 0.5, 1e-4):
+        params = SamplingParams(max_new_tokens=160, temperature=1.0, stop_token_ids=stops, grammar=g,
+                                grammar_temperature=block_t)
+        out = model.generate(ctx, 4, params, torch.Generator().manual_seed(3))
+        states = g.states(out.ids)
+        block = out.mask & (states != FREE)
+        assert bool(out.finished.all()) and bool((out.mask & (states == FREE)).sum(1).gt(1).any())  # free text too
+        with torch.no_grad():
+            lp, _ = policy_logprobs(model, ctx, prompt_index, out.ids, out.mask, 1.0, 16, g.allowed, states, block_t)
+        assert (lp[out.mask] - out.logprobs[out.mask]).abs().max().item() < 1e-4
+        in_block[block_t] = out.logprobs[block].mean().item()
+        if block_t is not None:
+            with torch.no_grad():
+                at_1, _ = policy_logprobs(model, ctx, prompt_index, out.ids, out.mask, 1.0, 16, g.allowed, states)
+            free = out.mask & (states == FREE)
+            assert torch.allclose(lp[free], at_1[free], atol=1e-5)  # free text at the plain temperature
+            assert (lp[block] - at_1[block]).abs().max().item() > 1e-2
+    assert in_block[1e-4] > -1e-3 > in_block[0.5] > in_block[None]  # cooler block, likelier tokens
+    with pytest.raises(ValueError, match="needs a grammar"):
+        model.generate(ctx, 1, SamplingParams(max_new_tokens=4, grammar_temperature=0.5))
+
+
 def test_constrained_grpo_trains_and_every_rollout_parses():
     from grpo_core.config import GRPOConfig
     from grpo_core.dist import init_distributed

@@ -95,6 +95,10 @@ def test_config_errors_name_the_key():
         from_dict(GRPOConfig, {"group_size": 1})
     cfg = from_dict(GRPOConfig, {"adam_betas": [0.9, 0.95], "stop_token_ids": [2]})
     assert cfg.adam_betas == (0.9, 0.95) and cfg.stop_token_ids == (2,) and cfg.eps_high == 0.2
+    with pytest.raises(ValueError, match="'grammar_temperature' must be > 0"):
+        from_dict(GRPOConfig, {"grammar_temperature": 0.0})
+    with pytest.raises(ValueError, match="'grammar_temperature' is the temperature inside a grammar's block"):
+        grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(grammar_temperature=0.5), env=DistEnv())
 
 
 def test_rank_seeds_differ_and_shards_hold_whole_prompts():

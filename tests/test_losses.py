@@ -247,6 +247,39 @@ def test_masked_completion_logprobs_match_a_naive_masked_softmax(chunk):
         token_logprobs(hidden[0].detach(), weight.detach(), ids[0], 1.0, 4, allowed, None)
 
 
+@pytest.mark.parametrize("chunk", [1, 4, 1000])
+def test_per_token_temperature_matches_a_naive_softmax_row_by_row(chunk):
+    # grammar_temperature: tokens inside a grammar's block take their own temperature. Each row's log-prob and
+    # gradient must be those of softmax(z / its own T), here against the naive [B, T, V] version with T per token.
+    g = torch.Generator().manual_seed(5)
+    b, t, h, v = 3, 6, 8, 13
+    hidden = torch.randn(b, t, h, generator=g, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(v, h, generator=g, dtype=torch.float64, requires_grad=True)
+    ids = torch.randint(0, v, (b, t), generator=g)
+    mask = torch.arange(t)[None] < torch.tensor([6, 2, 5])[:, None]
+    temps = torch.where(torch.rand(b, t, generator=g) < 0.5, 0.3, 0.9).double()  # [b, t]
+    lp, ent = completion_logprobs(hidden, weight, ids, mask, temps, chunk)
+    logits = (hidden @ weight.t()) / temps[..., None]  # [b, t, v]
+    ref = torch.log_softmax(logits, dim=-1)
+    ref_lp = ref.gather(-1, ids[..., None]).squeeze(-1)
+    assert torch.allclose(lp[mask], ref_lp[mask], atol=1e-12) and (lp[~mask] == 0).all()
+    assert torch.allclose(ent[mask], -(ref.exp() * ref).sum(-1)[mask], atol=1e-12)
+    at_09, _ = completion_logprobs(hidden, weight, ids, mask, 0.9, chunk)
+    low = mask & (temps < 0.5)
+    assert (lp[low] - at_09[low]).abs().max() > 1e-3  # the per-token temperature is used, not the scalar
+    w = torch.randn(b, t, generator=g, dtype=torch.float64)
+    gh, gw = torch.autograd.grad((lp * w).sum(), (hidden, weight))
+    rh, rw = torch.autograd.grad((torch.where(mask, ref_lp, 0.0) * w).sum(), (hidden, weight))
+    assert torch.allclose(gh, rh, atol=1e-10) and torch.allclose(gw, rw, atol=1e-10)
+    tgt, t_row = ids[0], temps[0]
+    assert torch.autograd.gradcheck(lambda h, w: token_logprobs(h, w, tgt, t_row, chunk)[0],
+                                    (hidden[0].detach().requires_grad_(), weight.detach().requires_grad_()))
+    with pytest.raises(ValueError, match="per-token temperature must be"):
+        completion_logprobs(hidden, weight, ids, mask, temps[:, :3], chunk)
+    with pytest.raises(ValueError, match="> 0 on every token"):
+        token_logprobs(hidden[0], weight, tgt, torch.zeros(t, dtype=torch.float64), chunk)
+
+
 def test_token_logprobs_gradcheck_and_fp32_dtype():
     g = torch.Generator().manual_seed(2)
     h = torch.randn(6, 4, generator=g, dtype=torch.float64, requires_grad=True)

@@ -34,6 +34,9 @@ class SamplingParams:
     # A `vlm.grammar.TokenGrammar`: every row's tokens are masked by its automaton state (state 0, free text, at
     # the start). The log-probs are then those of the masked distribution. None = unconstrained.
     grammar: Any = None
+    # Sampling only, with a grammar: the temperature of the tokens drawn in any grammar state but free text (the
+    # constrained block, drive-r1's waypoint list); the log-probs use it there too. None = `temperature` everywhere.
+    grammar_temperature: float | None = None
 
 
 @dataclass
@@ -93,11 +96,15 @@ def sample_tokens(
     params: Any,
     generator: torch.Generator | None,
     numbers: tuple[torch.Tensor, torch.Tensor] | None = None,
+    row_temperature: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """logits [B, V] -> (token [B] long, its log-prob [B] float32 under softmax(logits / T)).
 
-    numbers: `number_table(params.number_values)`; greedy rows then choose number tokens by `median_number_tokens`."""
+    numbers: `number_table(params.number_values)`; greedy rows then choose number tokens by `median_number_tokens`.
+    row_temperature: [B, 1], each row's own T when sampling (`grammar_temperature`); None = the params' one."""
     temp = sampling_temperature(params)
+    if row_temperature is not None and not params.greedy:
+        temp = row_temperature
     scaled = logits.float() / temp
     logp_all = torch.log_softmax(scaled, dim=-1)
     if params.greedy:
@@ -228,14 +235,22 @@ def generate(
     values = getattr(params, "number_values", None)
     numbers = number_table(values, dev) if params.greedy and values is not None else None
     grammar = getattr(params, "grammar", None)
+    block_t = getattr(params, "grammar_temperature", None)
+    if block_t is not None and grammar is None:
+        raise ValueError("grammar_temperature is the temperature inside a grammar's block; it needs a grammar")
+    if block_t is not None and block_t <= 0:
+        raise ValueError(f"grammar_temperature must be > 0, got {block_t}")
     if grammar is not None:
         grammar = grammar.to(dev)
         state = torch.zeros(batch, dtype=torch.long, device=dev)
+    row_t = None
     steps = 0
     for t in range(new):
         if grammar is not None:
             logits = grammar.mask(logits, state)
-        tok, logp = sample_tokens(logits, params, generator, numbers)
+            if block_t is not None:  # [B, 1]: the block's temperature in any state but free text
+                row_t = torch.where(state[:, None] != 0, block_t, sampling_temperature(params))
+        tok, logp = sample_tokens(logits, params, generator, numbers, row_t)
         if grammar is not None:
             state = grammar.advance(state, tok)
         alive = ~finished
