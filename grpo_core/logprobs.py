@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import torch
 
-
 Temperature = float | torch.Tensor  # one for every token, or [N] (one per token)
 
 

@@ -270,31 +270,37 @@ def test_cot_mode_strata_reads_the_mode_of_each_completion():
 
 @pytest.mark.parametrize("which", ["2B", "4B"])
 def test_recipes_run_from_released_internvl2_2b_and_4b_layouts(world, tmp_path, which):
-    """`model.init` at an InternVL2-2B or -4B directory in its released layout (micro sizes, random weights, the
-    world's tokenizer): stage-2 SFT, a GRPO step and eval run through it, in its chat template. The tokenizer lacks
-    Phi-3's <|user|> / <|end|>, so the 4B model also gets their embedding rows."""
+    """`model.init` at an InternVL2-2B or -4B directory in its released layout (micro sizes, random weights):
+    stage-2 SFT, a GRPO step and eval run through it, in its chat template. The 4B directory has the world's
+    tokenizer.json, which lacks Phi-3's <|user|> / <|end|>, so the model gets their embedding rows. The 2B one has
+    InternLM2's form: a sentencepiece tokenizer.model (trained on the world's text) and a tokenizer_config.json with
+    <s> as BOS and InternVL's image tokens; it gets rows for the project's tokens it lacks (<think>, ...)."""
     import shutil
 
-    from vlm_testlib import internlm2_llm_config, internvl_dir, phi3_llm_config
+    from vlm_testlib import internlm2_llm_config, internlm2_tokenizer_dir, internvl_dir, phi3_llm_config
 
     from vlm import load_pretrained
 
-    tok_file = world / "init" / "model" / "tokenizer.json"
-    vocab = load_pretrained(world / "init" / "model")[1].vocab_size
     src = tmp_path / "released"
     src.mkdir()
-    llm = {**internlm2_llm_config(vocab), "max_position_embeddings": 2048} if which == "2B" else phi3_llm_config(vocab)
+    if which == "2B":
+        _, vocab = internlm2_tokenizer_dir(src, tokenizer_corpus(read_samples(world / "train.jsonl")), 600)
+        llm = {**internlm2_llm_config(vocab), "max_position_embeddings": 2048}
+        grown = 5  # <|endoftext|>, <think>, </think>, <trajectory>, </trajectory>
+    else:
+        vocab = load_pretrained(world / "init" / "model")[1].vocab_size
+        shutil.copy(world / "init" / "model" / "tokenizer.json", src / "tokenizer.json")
+        llm, grown = phi3_llm_config(vocab), 4  # <|system|>, <|user|>, <|assistant|>, <|end|>
     internvl_dir(src, llm, "internlm2-chat" if which == "2B" else "phi3-chat")
-    shutil.copy(tok_file, src / "tokenizer.json")
     data = ["--set", f"data.train={world / 'train.jsonl'}", "--set", "train.progress=false"]
     sft = cli("train", "sft", "--config", "configs/micro/stage2.toml", "--set", f"out={tmp_path / 'sft'}",
               "--set", f"model.init={src}", "--set", "train.steps=2", "--set", "target=long", *data)
     assert sft.returncode == 0, sft.stderr[-2000:]
-    assert (which == "4B") == ("added 4 embedding rows" in sft.stderr), sft.stderr[-2000:]
+    assert f"added {grown} embedding rows" in sft.stderr, sft.stderr[-2000:]
     saved = json.loads((tmp_path / "sft" / "model" / "config.json").read_text())
     assert saved["lm_architecture"] == llm["architectures"][0]
     assert saved["chat_template"] == ("chatml" if which == "2B" else "phi3")
-    assert saved["lm"]["vocab_size"] == vocab + (4 if which == "4B" else 0)
+    assert saved["lm"]["vocab_size"] == vocab + grown
     grpo = cli("train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'grpo'}",
                "--set", f"model.init={tmp_path / 'sft' / 'model'}", "--set", "train.steps=1",
                "--set", "train.max_new_tokens=12", "--set", "train.eval_every=0", *data)
@@ -307,14 +313,17 @@ def test_recipes_run_from_released_internvl2_2b_and_4b_layouts(world, tmp_path, 
     assert ev.returncode == 0, ev.stderr[-2000:]
     preds = [json.loads(line) for line in (tmp_path / "ev" / "predictions_image.jsonl").read_text().splitlines()]
     assert len(preds) == 4
-    if which == "4B":  # the prompts were phi3-chat: the model's turn opened with <|assistant|>
-        from drive_r1.recipes.common import ImageStore, plan_prompt
+    from drive_r1.recipes.common import ImageStore, plan_prompt
 
-        model, tok = load_pretrained(tmp_path / "grpo" / "model")
-        s = read_samples(world / "val.jsonl")[0]
-        text = tok.decode(plan_prompt(s, tok, model, ImageStore(56), cot=True).input_ids)
+    model, tok = load_pretrained(tmp_path / "grpo" / "model")
+    s = read_samples(world / "val.jsonl")[0]
+    text = tok.decode(plan_prompt(s, tok, model, ImageStore(56), cot=True).input_ids)
+    if which == "4B":  # the prompts were phi3-chat: the model's turn opened with <|assistant|>
         assert text.startswith("<|system|>\n") or text.startswith("<|user|>\n"), text[:80]
         assert text.endswith("<|end|><|assistant|>\n") and "<|im_start|>" not in text
+    else:  # InternLM2's: <s> opens the conversation, and the trained model kept it
+        assert text.startswith("<s><|im_start|>system\n"), text[:80]
+        assert text.endswith("<|im_end|><|im_start|>assistant\n")
 
 
 def test_sft_and_grpo_under_torchrun_with_fsdp(world, tmp_path):

@@ -103,3 +103,42 @@ def internlm2_llm_config(vocab_size: int, bias: bool = False) -> dict:
             "intermediate_size": 80, "num_hidden_layers": 2, "num_attention_heads": 8, "num_key_value_heads": 2,
             "rope_theta": 1e6, "rms_norm_eps": 1e-5, "max_position_embeddings": 256, "bias": bias,
             "rope_scaling": {"type": "dynamic", "factor": 2.0}, "tie_word_embeddings": False}
+
+
+# InternLM2's own trainer settings as its tokenizer.model records them are not known here; these cover what its
+# converter handles: BPE, byte fallback, no dummy prefix, identity normalisation, user-defined chat tokens.
+INTERNLM2_LIKE = dict(byte_fallback=True, split_digits=True, add_dummy_prefix=False, remove_extra_whitespaces=False,
+                      allow_whitespace_only_pieces=True, normalization_rule_name="identity",
+                      user_defined_symbols=["<|im_end|>", "<|im_start|>"])
+
+
+def train_spm(path: Path, lines, vocab_size: int = 2000, **kw):
+    """Train a sentencepiece model on `lines` (the reference library, a test dependency), write it to `path` and
+    return its processor."""
+    import io
+
+    import sentencepiece as spm
+
+    buf = io.BytesIO()
+    spm.SentencePieceTrainer.train(sentence_iterator=iter(lines), model_writer=buf, vocab_size=vocab_size,
+                                   model_type=kw.pop("model_type", "bpe"), character_coverage=0.995, minloglevel=2,
+                                   **kw)
+    Path(path).write_bytes(buf.getvalue())
+    return spm.SentencePieceProcessor(model_proto=buf.getvalue())
+
+
+def internlm2_tokenizer_dir(d: Path, lines, vocab_size: int = 2000):
+    """An InternVL2-2B-style tokenizer in `d`: a sentencepiece BPE tokenizer.model trained on `lines`, the chat tokens
+    as user-defined pieces, and a tokenizer_config.json (InternLM2Tokenizer, <s> as BOS, InternVL's image tokens
+    added after the vocabulary). Returns the reference processor and the vocabulary size with the added tokens."""
+    import json
+
+    sp = train_spm(Path(d) / "tokenizer.model", lines, vocab_size, **INTERNLM2_LIKE)
+    n = sp.get_piece_size()
+    added = {str(i): {"content": t, "special": True} for i, t in [(0, "<unk>"), (1, "<s>"), (2, "</s>")]}
+    added.update({str(n + k): {"content": t, "special": True}
+                  for k, t in enumerate(["<img>", "</img>", "<IMG_CONTEXT>"])})
+    (Path(d) / "tokenizer_config.json").write_text(json.dumps({
+        "tokenizer_class": "InternLM2Tokenizer", "bos_token": "<s>", "eos_token": "</s>",
+        "added_tokens_decoder": added}))
+    return sp, n + 3

@@ -5,7 +5,8 @@
     phi3 (4B's phi3-chat):
         <|system|>\n{SYS}<|end|><|user|>\n{Q}<|end|><|assistant|>\n{A}<|end|>
 
-No newline after the end token. Each `<image>` placeholder in a message becomes `<img>` + `<IMG_CONTEXT>` x n +
+No newline after the end token. A tokenizer with a BOS token (`Tokenizer.bos_id`, InternLM2's <s>) opens the
+conversation with it, as InternLM2's chat template does. Each `<image>` placeholder in a message becomes `<img>` + `<IMG_CONTEXT>` x n +
 `</img>`. Text pieces are encoded in one batch call; the image blocks are spliced as ids, never as text.
 """
 
@@ -44,8 +45,8 @@ def _encode(
         texts.append(t.opens["assistant"][1])
     enc = iter(tok.encode_batch(texts))
     headers = [next(enc) for _ in messages]
-    ids: list[int] = []
-    mask: list[bool] = []
+    ids: list[int] = [] if tok.bos_id is None else [tok.bos_id]
+    mask: list[bool] = [False] * len(ids)
     for m, header, pieces in zip(messages, headers, pieces_per_msg):
         train = m["role"] == "assistant"
         ids.append(tok.token_id(t.opens[m["role"]][0]))

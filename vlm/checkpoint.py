@@ -1,4 +1,5 @@
-"""Checkpoint directories: `config.json` + `model.safetensors` (or a sharded index) + `tokenizer.json`.
+"""Checkpoint directories: `config.json` + `model.safetensors` (or a sharded index) + `tokenizer.json` (or a
+sentencepiece `tokenizer.model`, as InternLM2 ships it) + optionally `tokenizer_config.json`.
 
 Four layouts load:
   * this project's (`"architecture": "DriveR1VLM"`), keys as in `VLM.state_dict()`;
@@ -28,6 +29,10 @@ from .model import ARCHITECTURE, LM_CLASSES, VLM, VLMConfig
 from .tokenizer import IMG_CONTEXT, INTERNVL_TEMPLATES, PAD, Tokenizer
 
 WEIGHTS, INDEX, CONFIG, TOKENIZER = "model.safetensors", "model.safetensors.index.json", "config.json", "tokenizer.json"
+SPM_TOKENIZER, TOKENIZER_CONFIG = "tokenizer.model", "tokenizer_config.json"
+# transformers' tokenizer classes that add a BOS token when tokenizer_config.json does not say (their add_bos_token
+# default); every other class adds none.
+BOS_BY_DEFAULT = ("LlamaTokenizer", "LlamaTokenizerFast", "InternLM2Tokenizer", "InternLM2TokenizerFast")
 
 
 def read_config(path: Path) -> tuple[VLMConfig, str]:
@@ -128,15 +133,51 @@ def load_model(path: str | os.PathLike, dtype: torch.dtype = torch.float32, devi
     return model
 
 
+def _tokenizer_config(path: Path) -> tuple[dict[int, tuple[str, bool]], str | None]:
+    """tokenizer_config.json -> (its added tokens {id: (content, special)}, the BOS token a conversation opens with
+    or None). A missing file means neither."""
+    if not path.is_file():
+        return {}, None
+    try:
+        raw = json.loads(path.read_text())
+        added = {int(i): (t["content"], bool(t.get("special", False)))
+                 for i, t in (raw.get("added_tokens_decoder") or {}).items()}
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: invalid JSON ({e})") from None
+    except (AttributeError, KeyError, TypeError, ValueError):
+        raise ValueError(f"{path}: 'added_tokens_decoder' must map ids to {{\"content\": ...}} entries") from None
+    bos = raw.get("bos_token")
+    if isinstance(bos, dict):  # an AddedToken written out
+        bos = bos.get("content")
+    add = raw.get("add_bos_token", raw.get("tokenizer_class") in BOS_BY_DEFAULT)
+    if add and not isinstance(bos, str):
+        raise ValueError(f"{path}: add_bos_token is true but bos_token is {bos!r}")
+    return added, (bos if add else None)
+
+
+def load_tokenizer(d: Path, template: str = "chatml") -> Tokenizer:
+    """The tokenizer of checkpoint directory `d`: tokenizer.json, or else a sentencepiece tokenizer.model (with
+    tokenizer_config.json's added tokens); tokenizer_config.json's add_bos_token decides the BOS token."""
+    added, bos = _tokenizer_config(d / TOKENIZER_CONFIG)
+    try:
+        if (d / TOKENIZER).is_file() or not (d / SPM_TOKENIZER).is_file():
+            return Tokenizer.from_file(d / TOKENIZER, template, bos)
+        return Tokenizer.from_sentencepiece(d / SPM_TOKENIZER, added, template, bos)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{d}: no {TOKENIZER} or {SPM_TOKENIZER}") from None
+    except KeyError:
+        raise ValueError(f"{d / TOKENIZER_CONFIG}: bos_token {bos!r} is not in the vocabulary") from None
+
+
 def load_pretrained(path: str | os.PathLike, dtype: torch.dtype = torch.float32, device="cpu") -> tuple[VLM, Tokenizer]:
     """(model, tokenizer) from a checkpoint directory; fills the model's special-token ids from the tokenizer."""
     d = Path(path)
     model = load_model(d, dtype, device)
     cfg = model.cfg
-    tok = Tokenizer.from_file(d / TOKENIZER, cfg.chat_template)
+    tok = load_tokenizer(d, cfg.chat_template)
     rows = cfg.lm.vocab_size
     if tok.vocab_size - len(tok.added) > rows:
-        raise ValueError(f"{d / TOKENIZER}: {tok.vocab_size - len(tok.added)} tokens but the model has {rows} "
+        raise ValueError(f"{d}: the tokenizer has {tok.vocab_size - len(tok.added)} tokens but the model has {rows} "
                          "embeddings")
     if tok.vocab_size > rows:  # a released checkpoint without the project's special tokens (<think>, <trajectory>)
         new = [t for t in tok.added if tok.token_id(t) >= rows]
@@ -151,7 +192,8 @@ def load_pretrained(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
 
 
 def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike, state: dict | None = None) -> None:
-    """Write config.json, model.safetensors and tokenizer.json into a temp dir, then rename it into place. `state`
+    """Write config.json, model.safetensors, tokenizer.json and tokenizer_config.json into a temp dir, then rename
+    it into place. `state`
     (default: model.state_dict()) gives the weights, e.g. a sharded model's gathered in full."""
     d = Path(path)
     d.parent.mkdir(parents=True, exist_ok=True)
@@ -164,6 +206,9 @@ def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike, state: 
         config: dict[str, Any] = model.cfg.to_dict()
         (tmp / CONFIG).write_text(json.dumps(config, indent=2) + "\n")
         tok.save(tmp / TOKENIZER)
+        # What load_tokenizer reads besides tokenizer.json: whether conversations open with a BOS token.
+        bos = {"add_bos_token": tok.bos_id is not None, "bos_token": tok.bos_token}
+        (tmp / TOKENIZER_CONFIG).write_text(json.dumps(bos, indent=2) + "\n")
         old = None
         if d.exists():
             old = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".old-"))

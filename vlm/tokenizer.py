@@ -13,6 +13,8 @@ import torch
 from tokenizers import Tokenizer as HFTokenizer
 from tokenizers import decoders, models, pre_tokenizers, trainers
 
+from .spm import spm_to_tokenizer
+
 PAD = "<|endoftext|>"  # Qwen2's pad / end-of-text token
 IM_START, IM_END = "<|im_start|>", "<|im_end|>"
 IMG_START, IMG_END, IMG_CONTEXT = "<img>", "</img>", "<IMG_CONTEXT>"
@@ -47,8 +49,11 @@ INTERNVL_TEMPLATES = {"Hermes-2": "chatml", "internlm2-chat": "chatml", "phi3-ch
 
 
 class Tokenizer:
-    def __init__(self, tok: HFTokenizer, template: str = "chatml") -> None:
+    def __init__(self, tok: HFTokenizer, template: str = "chatml", bos: str | None = None) -> None:
         self.tok = tok
+        # The token every conversation opens with, when the checkpoint's tokenizer adds one (InternLM2's <s>:
+        # tokenizer_config.json's add_bos_token); None = none (Qwen2, and every tokenizer trained here).
+        self.bos_id = None if bos is None else self.token_id(bos)
         self.added: list[str] = []  # the project's special tokens this tokenizer did not have, in the order added
         self._add_missing(SPECIAL_TOKENS)
         self.pad_id = self.token_id(PAD)
@@ -93,7 +98,7 @@ class Tokenizer:
         return cls(tok)
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike, template: str = "chatml") -> Tokenizer:
+    def from_file(cls, path: str | os.PathLike, template: str = "chatml", bos: str | None = None) -> Tokenizer:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no tokenizer file")
@@ -101,7 +106,21 @@ class Tokenizer:
             tok = HFTokenizer.from_file(str(path))
         except Exception as e:  # tokenizers raises its own exception type on a malformed file
             raise ValueError(f"{path}: not a valid tokenizer.json ({e})") from None
-        return cls(tok, template)
+        return cls(tok, template, bos)
+
+    @classmethod
+    def from_sentencepiece(cls, path: str | os.PathLike, added: dict[int, tuple[str, bool]] | None = None,
+                           template: str = "chatml", bos: str | None = None) -> Tokenizer:
+        """A sentencepiece BPE `tokenizer.model` (InternLM2's), converted as InternLM2's fast tokenizer converts it
+        (`vlm.spm`); `added`: tokenizer_config.json's added tokens {id: (content, special)}."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no tokenizer file")
+        return cls(spm_to_tokenizer(path, added), template, bos)
+
+    @property
+    def bos_token(self) -> str | None:
+        return None if self.bos_id is None else self.tok.id_to_token(self.bos_id)
 
     def save(self, path: str | os.PathLike) -> None:
         path = Path(path)
