@@ -284,7 +284,7 @@ def short_cot(f: dict[str, Any], rng: np.random.Generator) -> str:
     and nothing moves the long one. On the branch alone (free logits, p(long) 0.5, a reward only for the cue),
     200 within-mode steps moved p(long) to 0.26, and with a label for each mode not at all
     (tests/test_strata_branch.py). Now each mode opens with one label token, and the cue is chosen after it. In the
-    demo's model the push stayed (README, "The branch token"): the label removes this cause, not every one."""
+    demo's model the push stayed (docs/EXPERIMENTS.md, "The branch token"): the label removes this cause, not every one."""
     cue = _cue_sentence(f)
     return (f"{fact_line(f)} {LONG_LABELS[-1]} {cue[0].upper()}{cue[1:]}, so I {_decision_phrase(f)}. "
             f"{format_decision(f['meta_action'])}")

@@ -200,7 +200,7 @@ def mode_reward(parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample
     score lower than short ones on every other reward, even in the scenes the split calls hard, so plain GRPO turns
     the fast-and-slow model into a short-CoT one. At weight 1 this term kept the long CoTs (43 of 200 val CoTs, 46 at
     the start) but not the plan (L2 1.09 -> 1.21 m; docs/EXPERIMENTS.md, "Smaller batches, and GRPO from a better
-    start"). The demo's answer is the GRPO recipe's `stratify_cot_mode` instead (README, "Why GRPO lost")."""
+    start"). The demo's answer is the GRPO recipe's `stratify_cot_mode` instead (docs/EXPERIMENTS.md, "Why GRPO lost")."""
     out = np.zeros(len(samples))
     for i, (p, s) in enumerate(zip(_as_parsed(parsed), samples)):
         if s.cot_mode is not None and cot_mode_of(p.think) == s.cot_mode:

@@ -109,7 +109,9 @@ def test_a_released_internlm2_directory_loads_with_its_bos_and_keeps_it_when_sav
     save_pretrained(model, tok, tmp_path / "saved")
     again = load_pretrained(tmp_path / "saved")[1]
     assert encode_prompt(again, [{"role": "user", "content": "Is the light red?"}], 0) == ids
-    plain = [t for t in LINES if not any(s in t for s in SPECIAL_TOKENS)]  # the project's tokens are matched whole
+    # The project's tokens and the config's added ones (<s>, <img>, ...) are matched whole; sentencepiece spells them.
+    whole = (*SPECIAL_TOKENS, "<unk>", "<s>", "</s>")
+    plain = [t for t in LINES if not any(s in t for s in whole)]
     assert len(plain) > 1000 and all(again.encode(t) == sp.encode(t) for t in plain)
     (src / "tokenizer_config.json").write_text('{"added_tokens_decoder": {"5": 3}}')
     with pytest.raises(ValueError, match="tokenizer_config.json: 'added_tokens_decoder' must map"):

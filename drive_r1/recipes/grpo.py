@@ -61,7 +61,7 @@ class GRPORecipe:
     stratify_cot_mode: bool = False  # advantages within each group's long / short CoT rollouts (not the paper's)
     # The KL term's weight on the token that chooses the CoT mode: the first " Traffic" (the long CoT's first label)
     # or " Ego" (the short CoT's) of each completion; every other token keeps weight 1. Not the paper's. With strata
-    # the long mode's log-odds still fell on every val scene (README, "The branch token"); a weight of 30 cut the
+    # the long mode's log-odds still fell on every val scene (docs/EXPERIMENTS.md, "The branch token"); a weight of 30 cut the
     # fall to a third in one draw.
     mode_kl_weight: float = 1.0  # beta times this on the mode token's KL; 1 = the plain KL everywhere
     # The held-out check (`train.eval_every` > 0): greedy plans for the first `eval_limit` samples of `data.val`,
