@@ -198,12 +198,23 @@ def _naive_logprobs(hidden, weight, ids, temperature):
     return lp.gather(-1, ids[..., None]).squeeze(-1), -(lp.exp() * lp).sum(-1)
 
 
+def _leaf(g: torch.Generator, *shape: int) -> torch.Tensor:
+    return torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
+
+
+def _assert_same_grads(lp, ref_lp, mask, hidden, weight, g):
+    """The gradients of an arbitrary weighting of the log-probs match autograd through the naive version."""
+    w = torch.randn(lp.shape, generator=g, dtype=torch.float64)
+    gh, gw = torch.autograd.grad((lp * w).sum(), (hidden, weight))
+    rh, rw = torch.autograd.grad((torch.where(mask, ref_lp, 0.0) * w).sum(), (hidden, weight))
+    assert torch.allclose(gh, rh, atol=1e-10) and torch.allclose(gw, rw, atol=1e-10)
+
+
 @pytest.mark.parametrize("chunk", [1, 3, 1000])
 def test_completion_logprobs_match_naive_log_softmax(chunk):
     g = torch.Generator().manual_seed(1)
     b, t, h, v = 3, 5, 8, 17
-    hidden = torch.randn(b, t, h, generator=g, dtype=torch.float64, requires_grad=True)
-    weight = torch.randn(v, h, generator=g, dtype=torch.float64, requires_grad=True)
+    hidden, weight = _leaf(g, b, t, h), _leaf(g, v, h)
     ids = torch.randint(0, v, (b, t), generator=g)
     mask = torch.arange(t)[None] < torch.tensor([5, 2, 4])[:, None]
     lp, ent = completion_logprobs(hidden, weight, ids, mask, temperature=0.9, chunk=chunk)
@@ -211,10 +222,7 @@ def test_completion_logprobs_match_naive_log_softmax(chunk):
     assert torch.allclose(lp[mask], ref_lp[mask], atol=1e-12) and (lp[~mask] == 0).all()
     assert torch.allclose(ent[mask], ref_ent[mask], atol=1e-12)
     # gradients of an arbitrary weighting against autograd through the naive version
-    w = torch.randn(b, t, generator=g, dtype=torch.float64)
-    gh, gw = torch.autograd.grad((lp * w).sum(), (hidden, weight))
-    rh, rw = torch.autograd.grad((torch.where(mask, ref_lp, 0.0) * w).sum(), (hidden, weight))
-    assert torch.allclose(gh, rh, atol=1e-10) and torch.allclose(gw, rw, atol=1e-10)
+    _assert_same_grads(lp, ref_lp, mask, hidden, weight, g)
 
 
 @pytest.mark.parametrize("chunk", [1, 4, 1000])
@@ -222,8 +230,7 @@ def test_masked_completion_logprobs_match_a_naive_masked_softmax(chunk):
     # A grammar-constrained policy: each token's state forbids some of the vocabulary (never the token drawn).
     g = torch.Generator().manual_seed(3)
     b, t, h, v, n_states = 3, 6, 8, 11, 4
-    hidden = torch.randn(b, t, h, generator=g, dtype=torch.float64, requires_grad=True)
-    weight = torch.randn(v, h, generator=g, dtype=torch.float64, requires_grad=True)
+    hidden, weight = _leaf(g, b, t, h), _leaf(g, v, h)
     allowed = torch.rand(n_states, v, generator=g) < 0.5
     allowed[0] = True  # state 0 allows everything, as free text does
     states = torch.randint(0, n_states, (b, t), generator=g)
@@ -239,10 +246,7 @@ def test_masked_completion_logprobs_match_a_naive_masked_softmax(chunk):
     assert torch.allclose(ent[mask], ref_ent[mask], atol=1e-12) and ent.isfinite().all()
     plain, _ = completion_logprobs(hidden, weight, ids, mask, 0.8, chunk)
     assert (lp[mask] > plain[mask] + 1e-6).any()  # the mask moved mass onto the allowed tokens
-    w = torch.randn(b, t, generator=g, dtype=torch.float64)
-    gh, gw = torch.autograd.grad((lp * w).sum(), (hidden, weight))
-    rh, rw = torch.autograd.grad((torch.where(mask, ref_lp, 0.0) * w).sum(), (hidden, weight))
-    assert torch.allclose(gh, rh, atol=1e-10) and torch.allclose(gw, rw, atol=1e-10)
+    _assert_same_grads(lp, ref_lp, mask, hidden, weight, g)
     with pytest.raises(ValueError, match="go together"):
         token_logprobs(hidden[0].detach(), weight.detach(), ids[0], 1.0, 4, allowed, None)
 
@@ -253,8 +257,7 @@ def test_per_token_temperature_matches_a_naive_softmax_row_by_row(chunk):
     # gradient must be those of softmax(z / its own T), here against the naive [B, T, V] version with T per token.
     g = torch.Generator().manual_seed(5)
     b, t, h, v = 3, 6, 8, 13
-    hidden = torch.randn(b, t, h, generator=g, dtype=torch.float64, requires_grad=True)
-    weight = torch.randn(v, h, generator=g, dtype=torch.float64, requires_grad=True)
+    hidden, weight = _leaf(g, b, t, h), _leaf(g, v, h)
     ids = torch.randint(0, v, (b, t), generator=g)
     mask = torch.arange(t)[None] < torch.tensor([6, 2, 5])[:, None]
     temps = torch.where(torch.rand(b, t, generator=g) < 0.5, 0.3, 0.9).double()  # [b, t]
@@ -267,10 +270,7 @@ def test_per_token_temperature_matches_a_naive_softmax_row_by_row(chunk):
     at_09, _ = completion_logprobs(hidden, weight, ids, mask, 0.9, chunk)
     low = mask & (temps < 0.5)
     assert (lp[low] - at_09[low]).abs().max() > 1e-3  # the per-token temperature is used, not the scalar
-    w = torch.randn(b, t, generator=g, dtype=torch.float64)
-    gh, gw = torch.autograd.grad((lp * w).sum(), (hidden, weight))
-    rh, rw = torch.autograd.grad((torch.where(mask, ref_lp, 0.0) * w).sum(), (hidden, weight))
-    assert torch.allclose(gh, rh, atol=1e-10) and torch.allclose(gw, rw, atol=1e-10)
+    _assert_same_grads(lp, ref_lp, mask, hidden, weight, g)
     tgt, t_row = ids[0], temps[0]
     assert torch.autograd.gradcheck(lambda h, w: token_logprobs(h, w, tgt, t_row, chunk)[0],
                                     (hidden[0].detach().requires_grad_(), weight.detach().requires_grad_()))
