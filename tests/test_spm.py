@@ -87,6 +87,9 @@ def test_a_file_that_is_not_a_model_is_a_one_line_error(tmp_path):
     bad.write_bytes(b"")
     with pytest.raises(ValueError, match="no pieces"):
         read_model(bad)
+    bad.write_bytes(b"\x0a\x04\x0a\x02\xff\xfe")  # a piece whose text is not UTF-8
+    with pytest.raises(ValueError, match=f"{bad}: not a sentencepiece model .a piece is not UTF-8"):
+        read_model(bad)
 
 
 def test_a_released_internlm2_directory_loads_with_its_bos_and_keeps_it_when_saved(tmp_path):

@@ -84,8 +84,13 @@ def read_model(path: str | Path) -> dict:
     byte_fallback, unk_id, add_dummy_prefix, remove_extra_whitespaces, escape_whitespaces, normalizer name and
     whether it has a precompiled character map. Absent fields take the proto's defaults."""
     path = Path(path)
-    where = str(path)
-    buf = path.read_bytes()
+    try:
+        return _read_model(path.read_bytes(), str(path))
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a sentencepiece model (a piece is not UTF-8: {e.reason})") from None
+
+
+def _read_model(buf: bytes, where: str) -> dict:
     pieces: list[tuple[str, float, int]] = []
     # proto2 defaults (sentencepiece_model.proto)
     info = {"model_type": 1, "byte_fallback": False, "unk_id": 0, "add_dummy_prefix": True,
