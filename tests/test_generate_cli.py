@@ -33,7 +33,7 @@ def test_greedy_cli_prints_hf_generate_text(hf_dir):
     d, hf, tok = hf_dir
     prompt = "the ego car keeps speed and turns left"
     ids = torch.tensor([encode_prompt(tok, [{"role": "user", "content": prompt}])])
-    stops = [tok.im_end_id, tok.pad_id]
+    stops = [tok.end_of_turn_id, tok.pad_id]
     with torch.no_grad():
         ref = hf.generate(input_ids=ids, max_new_tokens=32, do_sample=False, eos_token_id=stops,
                           pad_token_id=tok.pad_id)[0, ids.shape[1]:].tolist()
@@ -49,7 +49,7 @@ def test_vlm_checkpoint_with_image_round_trips(tmp_path):
     tok = tiny_tokenizer()
     cfg = preset("micro", vocab_size=tok.vocab_size)
     cfg.img_context_token_id, cfg.pad_token_id = tok.img_context_id, tok.pad_id
-    cfg.stop_token_ids = (tok.im_end_id,)
+    cfg.stop_token_ids = (tok.end_of_turn_id,)
     torch.manual_seed(0)
     model = VLM(cfg).init_weights(std=0.1).eval()
     save_pretrained(model, tok, tmp_path / "ckpt")

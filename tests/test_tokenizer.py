@@ -95,3 +95,16 @@ def test_number_values_mark_exactly_the_digit_tokens():
     assert all(float(p.strip()) == v for p, v in numbers)  # each digit token's value is its digits
     assert "".join(p.strip() for p, _ in numbers) == "120573042"  # every digit is in a number token...
     assert all(math.isnan(v) for p, v in pieces if not p.strip().isdigit())  # ...and nothing else is
+
+
+@pytest.mark.parametrize("template, template_tokens", [("chatml", ["<|im_start|>", "<|im_end|>"]),
+                                                       ("phi3", ["<|system|>", "<|user|>", "<|assistant|>", "<|end|>"])])
+def test_a_foreign_vocabulary_gets_the_project_tokens_and_only_its_templates(template, template_tokens):
+    # A released vocabulary without the project's tokens: they and the chat template's own are added, and no other
+    # template's (a Phi-3 vocabulary needs no ChatML rows).
+    foreign = HFTokenizer(models.BPE())
+    foreign.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok = Tokenizer(foreign, template)
+    project = [t for t in SPECIAL_TOKENS if t not in ("<|im_start|>", "<|im_end|>")]
+    assert tok.added == project + template_tokens
+    assert tok.end_of_turn_id == tok.token_id(template_tokens[-1])

@@ -20,7 +20,11 @@ IM_START, IM_END = "<|im_start|>", "<|im_end|>"
 IMG_START, IMG_END, IMG_CONTEXT = "<img>", "</img>", "<IMG_CONTEXT>"
 THINK_OPEN, THINK_CLOSE = "<think>", "</think>"
 TRAJ_OPEN, TRAJ_CLOSE = "<trajectory>", "</trajectory>"
+# The special tokens a tokenizer trained here starts with (ids 0-9, in this order).
 SPECIAL_TOKENS = (PAD, IM_START, IM_END, IMG_START, IMG_END, IMG_CONTEXT, THINK_OPEN, THINK_CLOSE, TRAJ_OPEN, TRAJ_CLOSE)
+# Those every tokenizer must have, whatever its chat template; the template's own (ChatML's <|im_start|> and
+# <|im_end|>, or phi3's) are added by `use_template`, so a Phi-3 vocabulary gets no unused ChatML rows.
+PROJECT_TOKENS = tuple(t for t in SPECIAL_TOKENS if t not in (IM_START, IM_END))
 ROLES = ("system", "user", "assistant")
 
 
@@ -55,9 +59,8 @@ class Tokenizer:
         # tokenizer_config.json's add_bos_token); None = none (Qwen2, and every tokenizer trained here).
         self.bos_id = None if bos is None else self.token_id(bos)
         self.added: list[str] = []  # the project's special tokens this tokenizer did not have, in the order added
-        self._add_missing(SPECIAL_TOKENS)
+        self._add_missing(PROJECT_TOKENS)
         self.pad_id = self.token_id(PAD)
-        self.im_start_id, self.im_end_id = self.token_id(IM_START), self.token_id(IM_END)
         self.img_start_id, self.img_end_id = self.token_id(IMG_START), self.token_id(IMG_END)
         self.img_context_id = self.token_id(IMG_CONTEXT)
         self.use_template(template)
