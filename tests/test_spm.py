@@ -119,6 +119,9 @@ def test_a_released_internlm2_directory_loads_with_its_bos_and_keeps_it_when_sav
     (src / "tokenizer_config.json").write_text('{"added_tokens_decoder": {"5": 3}}')
     with pytest.raises(ValueError, match="tokenizer_config.json: 'added_tokens_decoder' must map"):
         load_pretrained(src)
+    (src / "tokenizer_config.json").write_text('["a list"]')
+    with pytest.raises(ValueError, match="tokenizer_config.json: not a JSON object"):
+        load_pretrained(src)
     (src / "tokenizer_config.json").unlink()
     (src / "tokenizer.model").unlink()
     with pytest.raises(FileNotFoundError, match="no tokenizer.json or tokenizer.model"):

@@ -140,10 +140,13 @@ def _tokenizer_config(path: Path) -> tuple[dict[int, tuple[str, bool]], str | No
         return {}, None
     try:
         raw = json.loads(path.read_text())
-        added = {int(i): (t["content"], bool(t.get("special", False)))
-                 for i, t in (raw.get("added_tokens_decoder") or {}).items()}
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: invalid JSON ({e})") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: not a JSON object")
+    try:
+        added = {int(i): (t["content"], bool(t.get("special", False)))
+                 for i, t in (raw.get("added_tokens_decoder") or {}).items()}
     except (AttributeError, KeyError, TypeError, ValueError):
         raise ValueError(f"{path}: 'added_tokens_decoder' must map ids to {{\"content\": ...}} entries") from None
     bos = raw.get("bos_token")
@@ -193,8 +196,8 @@ def load_pretrained(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
 
 def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike, state: dict | None = None) -> None:
     """Write config.json, model.safetensors, tokenizer.json and tokenizer_config.json into a temp dir, then rename
-    it into place. `state`
-    (default: model.state_dict()) gives the weights, e.g. a sharded model's gathered in full."""
+    it into place. `state` (default: model.state_dict()) gives the weights, e.g. a sharded model's gathered in
+    full."""
     d = Path(path)
     d.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".tmp-"))
