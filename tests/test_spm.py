@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 LINES = [ln.rstrip("\n") for f in ("README.md", "docs/EXPERIMENTS.md", "grpo_core/README.md")
          for ln in (ROOT / f).read_text().splitlines() if ln.strip()]
 EDGE = ["hello  world", "  two leading spaces", "trailing  ", "emoji \U0001f697, é and 中文", "a\tb\nc", "12345.678",
-        "<|im_start|>user\nhi<|im_end|>", "", " ", "   ", "Meta-action: straight, decelerate."]
+        "<|im_start|>user\nhi<|im_end|>", "", " ", "   ", "Meta-action: straight, decelerate.", "  a  b   c  ",
+        "\t x  \n  y ", " \u3000 z"]
 LLAMA_LIKE = dict(byte_fallback=True, add_dummy_prefix=True, remove_extra_whitespaces=False,
                   normalization_rule_name="identity")
 
@@ -28,9 +29,12 @@ def train_spm(path: Path, vocab_size: int = 2000, **kw) -> spm.SentencePieceProc
     return _train_spm(path, LINES, vocab_size, **kw)
 
 
-@pytest.mark.parametrize("settings", [INTERNLM2_LIKE, LLAMA_LIKE, {**LLAMA_LIKE, "byte_fallback": False,
-                                                                   "split_by_whitespace": False}],
-                         ids=["internlm2-like", "llama-like", "no-byte-fallback"])
+@pytest.mark.parametrize("settings", [INTERNLM2_LIKE, LLAMA_LIKE,
+                                      {**LLAMA_LIKE, "byte_fallback": False, "split_by_whitespace": False},
+                                      {**LLAMA_LIKE, "remove_extra_whitespaces": True},
+                                      {**INTERNLM2_LIKE, "remove_extra_whitespaces": True}],
+                         ids=["internlm2-like", "llama-like", "no-byte-fallback", "llama-like-folding-spaces",
+                              "internlm2-like-folding-spaces"])
 def test_converted_tokenizer_encodes_like_sentencepiece(tmp_path, settings):
     sp = train_spm(tmp_path / "tokenizer.model", **settings)
     tok = spm_to_tokenizer(tmp_path / "tokenizer.model")
@@ -71,7 +75,6 @@ def test_added_tokens_rename_pieces_or_follow_the_vocabulary(tmp_path):
 @pytest.mark.parametrize("bad, match", [
     (dict(model_type="unigram"), "not BPE"),
     (dict(normalization_rule_name="nmt_nfkc"), "precompiled character map"),
-    (dict(remove_extra_whitespaces=True, normalization_rule_name="identity"), "remove_extra_whitespaces"),
 ])
 def test_models_it_cannot_reproduce_are_refused(tmp_path, bad, match):
     train_spm(tmp_path / "tokenizer.model", vocab_size=500, **{**LLAMA_LIKE, **bad})

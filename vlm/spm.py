@@ -10,12 +10,13 @@ LlamaConverter). This does the same conversion from the file's bytes:
   encoder merges the pair whose result scores highest, so the two agree;
 - unknown characters fall back to their UTF-8 bytes (`<0xNN>` pieces) when the model was trained with
   `byte_fallback`;
-- spaces become `▁`, with one prepended when the model adds a dummy prefix; decoding undoes both;
+- spaces become `▁`, with one prepended when the model adds a dummy prefix, after dropping leading and trailing
+  spaces and folding runs of them when it removes extra whitespace; decoding undoes the first two;
 - user-defined pieces are matched whole before BPE, as sentencepiece does.
 
 The file is a protobuf (sentencepiece_model.proto, `ModelProto`); the few fields used are read by a small wire-format
-reader. Normalisations this cannot reproduce (a precompiled character map such as nmt_nfkc, collapsing runs of
-whitespace) are refused with an error naming the field, rather than encoding differently from the model.
+reader. Normalisations this cannot reproduce (a precompiled character map such as nmt_nfkc) are refused with an
+error naming the field, rather than encoding differently from the model.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
-from tokenizers import AddedToken, decoders, normalizers
+from tokenizers import AddedToken, Regex, decoders, normalizers
 from tokenizers import Tokenizer as HFTokenizer
 from tokenizers.models import BPE
 
@@ -160,8 +161,6 @@ def spm_to_tokenizer(path: str | Path, added: dict[int, tuple[str, bool]] | None
     if info["charsmap"]:
         raise ValueError(f"{where}: normalizer_spec has a precompiled character map ({info['normalizer']!r}); "
                          "only identity normalisation is converted")
-    if info["remove_extra_whitespaces"]:
-        raise ValueError(f"{where}: normalizer_spec.remove_extra_whitespaces is set; it is not converted")
     if not info["escape_whitespaces"]:
         raise ValueError(f"{where}: normalizer_spec.escape_whitespaces is off; it is not converted")
     pieces = list(info["pieces"])
@@ -186,7 +185,11 @@ def spm_to_tokenizer(path: str | Path, added: dict[int, tuple[str, bool]] | None
     merges = bpe_merges(mergeable, scores)
     unk = pieces[info["unk_id"]][0] if 0 <= info["unk_id"] < size else None
     tok = HFTokenizer(BPE(vocab, merges, unk_token=unk, fuse_unk=True, byte_fallback=info["byte_fallback"]))
-    norm = [normalizers.Prepend(SPACE)] if info["add_dummy_prefix"] else []
+    norm = []
+    if info["remove_extra_whitespaces"]:  # sentencepiece drops leading and trailing spaces and folds runs of them
+        norm += [normalizers.Replace(Regex(r"\A +| +\z"), ""), normalizers.Replace(Regex(" {2,}"), " ")]
+    if info["add_dummy_prefix"]:
+        norm.append(normalizers.Prepend(SPACE))
     tok.normalizer = normalizers.Sequence([*norm, normalizers.Replace(" ", SPACE)])
     dec = [decoders.Replace(SPACE, " "), decoders.ByteFallback(), decoders.Fuse()]
     if info["add_dummy_prefix"]:
