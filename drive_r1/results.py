@@ -62,7 +62,8 @@ def fit_table(train: list, samples: list) -> list[str]:
 
 
 HELD_OUT = (("eval/reward_total", "reward (the run's terms)", 3), ("eval/paper_reward_total", "reward (T+F+R+M)", 3),
-            ("eval/l2_avg", "L2 Avg (m)", 2), ("eval/collision_avg", "Col Avg (%)", 2))
+            ("eval/l2_avg", "L2 Avg (m)", 2), ("eval/collision_avg", "Col Avg (%)", 2),
+            ("eval/sampled_reward_total", "sampled reward (the run's terms; `eval_samples` per sample)", 3))
 
 
 def held_out_lines(path: Path) -> list[str]:

@@ -94,7 +94,7 @@ def _rows(path: str | Path) -> list[dict]:
     return rows
 
 
-EVAL_REWARDS = ("eval/reward_total", "eval/paper_reward_total")
+EVAL_REWARDS = ("eval/reward_total", "eval/paper_reward_total", "eval/sampled_reward_total")
 
 
 def plot_curves(metrics_path: str | Path, path: Path) -> list[str]:

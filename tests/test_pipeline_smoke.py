@@ -88,8 +88,10 @@ def test_grpo_metrics_finite(demo_run):
     assert all(r["completion/length_mean"] > 0 for r in rows)
     held_out = _metrics(demo_run[0] / "grpo" / "train" / "eval.jsonl")  # micro: train.eval_every = 3 of 6 steps
     assert [r["step"] for r in held_out] == [0, 3, 6] and all(r["eval/n"] == 8 for r in held_out)
-    assert all(math.isfinite(r["eval/reward_total"]) and math.isfinite(r["eval/paper_reward_total"]) for r in held_out)
-    assert "GRPO held-out check, step | 0 | 3 | 6 |" in (demo_run[0] / "results.md").read_text()
+    assert all(math.isfinite(r[k]) for r in held_out
+               for k in ("eval/reward_total", "eval/paper_reward_total", "eval/sampled_reward_total"))
+    results = (demo_run[0] / "results.md").read_text()
+    assert "GRPO held-out check, step | 0 | 3 | 6 |" in results and "| sampled reward (the run's terms" in results
 
 
 def test_fresh_deletes_only_a_pipeline_run_directory(tmp_path):

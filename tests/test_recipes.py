@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from data.schema import read_samples
 from drive_r1.recipes.common import ModelSection, build_or_load, save_run_model, tokenizer_corpus
@@ -137,12 +138,12 @@ def test_dataset_with_a_bad_line(world, tmp_path):
     one_line_error(proc, "train.jsonl:3", "future")
 
 
-def _grpo(world, out, nproc):
+def _grpo(world, out, nproc, *extra):
     args = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={out}",
             "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
             "--set", "train.steps=2", "--set", "train.progress=false", "--set", "train.max_new_tokens=12",
             "--set", "stratify_cot_mode=true", "--set", "mode_kl_weight=30",
-            "--set", f"data.val={world / 'val.jsonl'}", "--set", "train.eval_every=1"]
+            "--set", f"data.val={world / 'val.jsonl'}", "--set", "train.eval_every=1", *extra]
     if nproc == 1:
         cmd = [sys.executable, "-m", "drive_r1.cli", *args]
     else:
@@ -157,23 +158,59 @@ def _grpo(world, out, nproc):
 def test_grpo_under_torchrun_same_metrics_structure(world, tmp_path):
     """The same metrics and held-out records under torchrun; before the first step both runs hold the same model,
     so their held-out checks (each rank decodes a shard, then all gather) score exactly the same."""
-    single, single_eval = _grpo(world, tmp_path / "one", 1)
-    double, double_eval = _grpo(world, tmp_path / "two", 2)
+    single, single_eval = _grpo(world, tmp_path / "one", 1, "--set", "eval_samples=2")
+    double, double_eval = _grpo(world, tmp_path / "two", 2, "--set", "eval_samples=2")
     assert len(single) == len(double) == 2
     assert [sorted(r) for r in single] == [sorted(r) for r in double]
     assert all("reward/strata_mixed_frac" in r for r in single + double)  # stratify_cot_mode reached the engine
     assert [r["step"] for r in single_eval] == [r["step"] for r in double_eval] == [0, 1, 2]
     assert [sorted(r) for r in single_eval] == [sorted(r) for r in double_eval]
     keys = {"eval/l2_avg", "eval/collision_avg", "eval/parse_failures", "eval/reward_total", "eval/reward_format",
-            "eval/paper_reward_total", "perf/eval_s"}
+            "eval/paper_reward_total", "eval/sampled_reward_total", "perf/eval_s"}
     assert keys <= set(single_eval[0]), sorted(single_eval[0])
-    drop_perf = lambda r: {k: v for k, v in r.items() if not k.startswith("perf/")}  # noqa: E731
-    assert drop_perf(single_eval[0]) == drop_perf(double_eval[0])
+    # The sampled draws are batched by each rank's share, so they differ with the world size; the greedy check not.
+    drop = lambda r: {k: v for k, v in r.items() if not k.startswith("perf/") and "sampled" not in k}  # noqa: E731
+    assert drop(single_eval[0]) == drop(double_eval[0])
+    assert all(-2.0 < r["eval/sampled_reward_total"] < 8.0 for r in single_eval + double_eval)  # finite, in range
     for run in ("one", "two"):  # the mode token's KL weight is part of the resolved config the run saved
         assert "mode_kl_weight = 30.0" in (tmp_path / run / "config.toml").read_text()
     # Both runs saw the same global batch (prompts_per_step rows split over the ranks).
     assert [r["train/seqs"] for r in single] == [r["train/seqs"] for r in double]
     assert (tmp_path / "two" / "model" / "model.safetensors").is_file()
+
+
+def test_held_out_sampled_reward_is_drawn_alike_in_every_check(world, tmp_path, monkeypatch):
+    """eval_samples: G completions per held-out sample, drawn as the rollouts are and seeded by position, not by
+    step, so a check of the same policy draws the same completions, and a moved policy other ones. (A random micro
+    model parses nothing, so every real reward is 0 here; a reward that reads the tokens stands in.)"""
+    from drive_r1.recipes import grpo as recipe_grpo
+    from grpo_core.dist import DistEnv
+    from vlm import load_pretrained
+
+    seen = []
+
+    def token_reward(_tok, _cfg, _strata=False):
+        def fn(prompts, comp, g):
+            seen.append((len(prompts), g, comp.ids.shape[0]))
+            even = ((comp.ids % 2 == 0) & comp.mask).sum(1).double() / comp.mask.sum(1).clamp(min=1)
+            return even.numpy(), {}
+        return fn
+
+    monkeypatch.setattr(recipe_grpo, "make_reward_fn", token_reward)
+    model, tok = load_pretrained(world / "init" / "model")
+    samples = read_samples(world / "val.jsonl")
+    recipe = recipe_grpo.GRPORecipe(eval_samples=3)
+    recipe.train.max_new_tokens, recipe.train.prompts_per_step, recipe.train.stop_token_ids = 8, 2, (tok.pad_id,)
+    sampled = recipe_grpo.sampled_reward_fn(tok, samples, recipe, DistEnv())
+    with torch.no_grad():
+        first, again = sampled(model), sampled(model)
+        assert seen == [(2, 3, 6), (2, 3, 6)] * 2  # 4 samples in batches of 2 prompts, 3 completions each
+        assert 0.0 < first < 1.0 and again == first
+        model.language_model.lm_head.weight.add_(torch.randn_like(model.language_model.lm_head.weight))
+        assert sampled(model) != first
+    one_line_error(cli("train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
+                       "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
+                       "--set", "eval_samples=-1"), "eval_samples")
 
 
 def test_grpo_held_out_check_without_val_data_is_a_one_line_error(world, tmp_path):

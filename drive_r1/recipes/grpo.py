@@ -38,9 +38,9 @@ from drive_r1.recipes.common import (
 )
 from drive_r1.recipes.evaluate import generate_predictions
 from grpo_core.config import GRPOConfig
-from grpo_core.dist import init_distributed
+from grpo_core.dist import init_distributed, rank_seed, reduce_sums, shard_range
 from grpo_core.grpo import grpo_train
-from grpo_core.policy import Completions
+from grpo_core.policy import Completions, SamplingParams
 from rewards import RewardConfig, compute_rewards
 from rewards.cli import score_predictions
 from rewards.parse import Parsed, parse_many
@@ -68,6 +68,12 @@ class GRPORecipe:
     # decoded as the policy is trained (the grammar with constrain_trajectory), scored with this run's rewards, the
     # paper's four and L2 / collision (ST-P3), into OUT/train/eval.jsonl.
     eval_limit: int = 100  # samples of data.val in each held-out check (0 = all)
+    # With eval_samples = G > 0 each check also draws G completions per held-out scene as the rollouts are drawn
+    # (train.temperature, the grammar, train.grammar_temperature) and logs their mean reward under this run's rewards
+    # as eval/sampled_reward_total: GRPO's own objective on scenes it does not train on. The draws are seeded the
+    # same in every check, so two checks differ only by the policy. The greedy plans can stay level while this rises
+    # (docs/EXPERIMENTS.md, "A cooler waypoint list, and 90 steps").
+    eval_samples: int = 0  # completions per held-out scene for eval/sampled_reward_total (0 = off)
     model: ModelSection = field(default_factory=ModelSection)  # model.init: the stage-2 SFT checkpoint
     data: DataSection = field(default_factory=DataSection)  # data.train: the prompts (planning samples)
     rewards: RewardConfig = field(default_factory=RewardConfig)  # T / F / R / M (+ optional C) switches and weights
@@ -120,6 +126,8 @@ def make_eval_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env):
     paper = RewardConfig(require_think=recipe.rewards.require_think)
     batch = recipe.train.prompts_per_step * recipe.train.group_size  # a rollout's rows: its memory fits
 
+    sampled = sampled_reward_fn(tok, samples, recipe, env) if recipe.eval_samples else None
+
     def eval_fn(policy) -> dict[str, float]:
         preds = generate_predictions(policy, tok, samples, recipe.cot, batch_size=batch,
                                      max_new_tokens=recipe.train.max_new_tokens, env=env, desc="held-out check",
@@ -132,9 +140,47 @@ def make_eval_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env):
         # the same texts under the paper's four (predictions come back in sample order); L2 and collision once
         paper_total, _ = compute_rewards(parse_many([p["text"] for p in preds]), samples, paper)
         out["eval/paper_reward_total"] = float(np.mean(paper_total))
+        if sampled is not None:
+            out["eval/sampled_reward_total"] = sampled(policy)
         return {k: float("nan") if v is None else v for k, v in out.items()}
 
     return eval_fn
+
+
+def sampled_reward_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env):
+    """policy -> the mean reward (this run's rewards) of `recipe.eval_samples` completions per sample, drawn as
+    GRPO's rollouts are; the same on every rank. Each rank draws for its own share of the samples (the ranks hold
+    equal shares, for FSDP), in batches of a rollout's size, each batch's generator seeded by its position."""
+    g = recipe.eval_samples
+    if len(samples) % env.world_size:
+        raise ConfigError(f"eval_samples: the {len(samples)} held-out samples (eval_limit) must split evenly over the "
+                          f"{env.world_size} ranks")
+    share = shard_range(len(samples), env)
+    reward_fn = make_reward_fn(tok, recipe.rewards)
+    per_batch = max(1, recipe.train.prompts_per_step // max(env.world_size, 1))
+
+    def sampled(policy) -> float:
+        device = policy.output_embedding().device
+        images = ImageStore(image_size_of(policy))
+        grammar = tokenizer_grammar(tok, policy.cfg.waypoint_decimals).to(device) if recipe.constrain_trajectory \
+            else None
+        params = SamplingParams(max_new_tokens=recipe.train.max_new_tokens, temperature=recipe.train.temperature,
+                                top_p=recipe.train.top_p, top_k=recipe.train.top_k,
+                                stop_token_ids=tuple(recipe.train.stop_token_ids), grammar=grammar,
+                                grammar_temperature=recipe.train.grammar_temperature)
+        total, n = 0.0, 0
+        for lo in range(share[0], share[1], per_batch):
+            chunk = [plan_prompt(s, tok, policy, images, cot=recipe.cot) for s in samples[lo : min(lo + per_batch,
+                                                                                                   share[1])]]
+            # seeded by the batch's position only: every check draws alike (not a training step's seed)
+            gen = torch.Generator(device=device).manual_seed(rank_seed(recipe.train.seed, 2**31 - 1, lo))
+            comp = policy.generate(policy.prepare(chunk), g, params, gen)
+            rewards = reward_fn(chunk, comp, g)[0]
+            total, n = total + float(np.sum(rewards)), n + len(rewards)
+        r = reduce_sums(env, {"s": total, "n": n})
+        return r["s"] / max(r["n"], 1)
+
+    return sampled
 
 
 def run(recipe: GRPORecipe) -> list[dict]:
@@ -165,6 +211,8 @@ def run(recipe: GRPORecipe) -> list[dict]:
     eval_fn = None
     if recipe.eval_limit < 0:
         raise ConfigError(f"config key 'eval_limit' must be >= 0, got {recipe.eval_limit}")
+    if recipe.eval_samples < 0:
+        raise ConfigError(f"config key 'eval_samples' must be >= 0, got {recipe.eval_samples}")
     if recipe.train.eval_every:
         val = read_samples(require(recipe.data.val, "data.val"), check_images=True)
         eval_fn = make_eval_fn(tok, val[: recipe.eval_limit] if recipe.eval_limit else val, recipe, env)
