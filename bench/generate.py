@@ -1,11 +1,15 @@
 """Sampler throughput: our prefix-shared KV-cache sampler vs transformers' `generate`, on the SAME `small` weights.
 
+`--lm qwen2` (default) runs the `small` preset's Qwen2 (InternVL2-1B's LM family) against `Qwen2ForCausalLM`;
+`--lm phi3` runs a Phi-3 of the same sizes (InternVL2-4B's LM family: fused qkv_proj / gate_up_proj, LongRoPE)
+against `Phi3ForCausalLM`.
+
 Batch 24 = 4 prompts x G 6, 128 new tokens each (no stop tokens, so every row runs to the end), fp32 for both,
 plus our bf16 number where the CPU has native bf16 (`grpo_core.train_common.bf16_native`). Runs are interleaved
 in one process and the median of `--repeats` is reported.
 The last line is JSON: {"ours_tok_s", "hf_tok_s", "ratio", ...}.
 
-    python -m bench.generate [--repeats 3] [--new-tokens 128]
+    python -m bench.generate [--lm qwen2|phi3] [--repeats 3] [--new-tokens 128]
 """
 
 from __future__ import annotations
@@ -38,6 +42,34 @@ def hf_from_ours(model: VLM):
     hf = Qwen2ForCausalLM(hcfg).eval()
     hf.load_state_dict(model.language_model.state_dict(), strict=True)
     return hf
+
+
+def phi3_pair(cfg):
+    """Our VLM with a Phi-3 LM of `cfg.lm`'s sizes (LongRoPE factors drawn once, short and long), and a transformers
+    Phi3ForCausalLM holding the same weights (module names equal to its keys)."""
+    from dataclasses import replace
+
+    from transformers import Phi3Config, Phi3ForCausalLM
+
+    from vlm.model import LM_CLASSES
+
+    c = cfg.lm
+    g = torch.Generator().manual_seed(0)
+    half = c.head_dim // 2
+    hcfg = Phi3Config(
+        vocab_size=c.vocab_size, hidden_size=c.hidden_size, intermediate_size=c.intermediate_size,
+        num_hidden_layers=c.num_hidden_layers, num_attention_heads=c.num_attention_heads,
+        num_key_value_heads=c.num_key_value_heads, max_position_embeddings=4 * c.max_position_embeddings,
+        original_max_position_embeddings=c.max_position_embeddings, rms_norm_eps=1e-5, tie_word_embeddings=False,
+        rope_parameters={"rope_type": "longrope", "rope_theta": 1e4,
+                         "short_factor": (1 + torch.rand(half, generator=g)).tolist(),
+                         "long_factor": (1 + 8 * torch.rand(half, generator=g)).tolist()},
+        pad_token_id=0, bos_token_id=None, eos_token_id=None,
+    )
+    ours = VLM(replace(cfg, lm=LM_CLASSES["Phi3ForCausalLM"][0].from_hf(hcfg.to_dict()))).init_weights().eval()
+    hf = Phi3ForCausalLM(hcfg).eval()
+    hf.load_state_dict(ours.language_model.state_dict(), strict=True)
+    return ours, hf
 
 
 # A drive-r1 planning prompt (system + ego state + history + 3 cameras x 16 image tokens at 112 px) is about
@@ -73,6 +105,7 @@ def run_hf(hf, ps, group: int, new: int, seed: int) -> tuple[float, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--lm", choices=("qwen2", "phi3"), default="qwen2", help="the LM family (default qwen2)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--new-tokens", type=int, default=128)
     ap.add_argument("--group", type=int, default=6)
@@ -84,8 +117,12 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cfg = preset("small", text_only=True)
-    model = VLM(cfg).init_weights().eval()
-    hf = hf_from_ours(model)
+    if args.lm == "phi3":
+        model, hf = phi3_pair(cfg)
+        cfg = model.cfg
+    else:
+        model = VLM(cfg).init_weights().eval()
+        hf = hf_from_ours(model)
     bf16 = None
     if bf16_native("cpu"):
         bf16 = VLM(cfg).eval()
@@ -113,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in med.items():
         print(f"| {k} | {v:.0f} |")
     result = {
+        "lm": args.lm,
         "ours_tok_s": round(med["ours"], 1),
         "hf_tok_s": round(med["hf"], 1),
         "ratio": round(med["ours"] / med["hf"], 2),
