@@ -401,3 +401,5 @@ def test_sft_and_grpo_under_torchrun_with_fsdp(world, tmp_path):
           for m in ("fsdp", "plain")]
     assert [r["step"] for r in ev[0]] == [r["step"] for r in ev[1]] == [0, 1, 2]
     assert ev[0][0]["eval/reward_total"] == pytest.approx(ev[1][0]["eval/reward_total"], rel=1e-6)
+    # and so did the sampled draws (micro's eval_samples = 2), each rank its equal share
+    assert ev[0][0]["eval/sampled_reward_total"] == pytest.approx(ev[1][0]["eval/sampled_reward_total"], rel=1e-6)

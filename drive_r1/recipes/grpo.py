@@ -39,6 +39,7 @@ from drive_r1.recipes.common import (
 from drive_r1.recipes.evaluate import generate_predictions
 from grpo_core.config import GRPOConfig
 from grpo_core.dist import init_distributed, rank_seed, reduce_sums, shard_range
+from grpo_core.fsdp import local
 from grpo_core.grpo import grpo_train
 from grpo_core.policy import Completions, SamplingParams
 from rewards import RewardConfig, compute_rewards
@@ -160,7 +161,7 @@ def sampled_reward_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env
     per_batch = max(1, recipe.train.prompts_per_step // max(env.world_size, 1))
 
     def sampled(policy) -> float:
-        device = policy.output_embedding().device
+        device = local(policy.output_embedding()).device  # a plain tensor or, under FSDP, a DTensor
         images = ImageStore(image_size_of(policy))
         grammar = tokenizer_grammar(tok, policy.cfg.waypoint_decimals).to(device) if recipe.constrain_trajectory \
             else None
