@@ -160,7 +160,9 @@ def sampled_reward_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env
     reward_fn = make_reward_fn(tok, recipe.rewards)
     per_batch = max(1, recipe.train.prompts_per_step // max(env.world_size, 1))
 
-    def sampled(policy) -> float:
+    built: dict = {}  # the prompts, grammar and sampling params, made at the first check and reused by the rest
+
+    def build(policy) -> dict:
         device = local(policy.output_embedding()).device  # a plain tensor or, under FSDP, a DTensor
         images = ImageStore(image_size_of(policy))
         grammar = tokenizer_grammar(tok, policy.cfg.waypoint_decimals).to(device) if recipe.constrain_trajectory \
@@ -169,10 +171,17 @@ def sampled_reward_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env
                                 top_p=recipe.train.top_p, top_k=recipe.train.top_k,
                                 stop_token_ids=tuple(recipe.train.stop_token_ids), grammar=grammar,
                                 grammar_temperature=recipe.train.grammar_temperature)
+        batches = [(lo, [plan_prompt(s, tok, policy, images, cot=recipe.cot)
+                         for s in samples[lo : min(lo + per_batch, share[1])]])
+                   for lo in range(share[0], share[1], per_batch)]
+        return {"device": device, "params": params, "batches": batches}
+
+    def sampled(policy) -> float:
+        if not built:
+            built.update(build(policy))
+        device, params = built["device"], built["params"]
         total, n = 0.0, 0
-        for lo in range(share[0], share[1], per_batch):
-            chunk = [plan_prompt(s, tok, policy, images, cot=recipe.cot) for s in samples[lo : min(lo + per_batch,
-                                                                                                   share[1])]]
+        for lo, chunk in built["batches"]:
             # seeded by the batch's position only: every check draws alike (not a training step's seed)
             gen = torch.Generator(device=device).manual_seed(rank_seed(recipe.train.seed, 2**31 - 1, lo))
             comp = policy.generate(policy.prepare(chunk), g, params, gen)
