@@ -195,7 +195,8 @@ def to_toml(cfg: Any) -> str:
 
 
 def _source_comments(cls: type) -> dict[str, str]:
-    """{field: trailing comment} read from the class source (and its dataclass bases)."""
+    """{field: comment} read from the class source (and its dataclass bases): the field line's trailing comment,
+    else the comment lines right above it."""
     out: dict[str, str] = {}
     for klass in reversed(cls.__mro__):
         if not dataclasses.is_dataclass(klass):
@@ -204,8 +205,16 @@ def _source_comments(cls: type) -> dict[str, str]:
             src = inspect.getsource(klass)
         except (OSError, TypeError):
             continue
-        for m in re.finditer(r"^\s+(\w+)\s*:[^#\n]*#\s*(.+)$", src, flags=re.M):
-            out[m.group(1)] = m.group(2).strip()
+        above: list[str] = []
+        for line in src.splitlines():
+            if c := re.match(r"^\s+#\s?(.*)$", line):
+                above.append(c.group(1).strip())
+                continue
+            if m := re.match(r"^\s+(\w+)\s*:[^#]*?(?:#\s*(.+))?$", line):
+                doc = m.group(2) or " ".join(above)
+                if doc:
+                    out[m.group(1)] = doc.strip()
+            above = []
     return out
 
 

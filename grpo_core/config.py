@@ -21,8 +21,8 @@ class TrainConfig:
     # optimizer and schedule
     lr: float = 1e-6
     weight_decay: float = 0.0  # applied to >= 2-D weights only; norms and biases never decay
-    adam_betas: tuple[float, float] = (0.9, 0.999)
-    adam_eps: float = 1e-8
+    adam_betas: tuple[float, float] = (0.9, 0.999)  # AdamW (beta1, beta2)
+    adam_eps: float = 1e-8  # AdamW epsilon
     warmup_steps: int = 0  # linear warmup over this many optimizer updates, then cosine
     min_lr_ratio: float = 0.0  # the cosine ends at lr * min_lr_ratio
     max_grad_norm: float = 1.0  # global L2 clip after the all-reduce; <= 0 disables clipping
@@ -57,16 +57,20 @@ class GRPOConfig(TrainConfig):
     prompts_per_step: int = 16  # global prompts per rollout batch (all ranks); the paper's batch 16
     group_size: int = 6  # G completions per prompt; the paper's 6
     mu: int = 1  # optimizer updates per rollout batch (PPO epochs); 1 = on-policy, ratio exactly 1
-    max_new_tokens: int = 256
+    max_new_tokens: int = 256  # rollout length cap per completion; a row that reaches it is truncated
     temperature: float = 0.9  # sampling and log-prob temperature (ms-swift default)
     # With a grammar (grpo_train's `grammar`): the sampling and log-prob temperature of the tokens drawn inside its
     # constrained block (every state but free text). Lower than `temperature`, the block is sampled nearer its
     # greedy choice while the free text around it explores as before. None = `temperature` everywhere.
     grammar_temperature: float | None = None
-    top_p: float = 1.0
-    top_k: int = 0
-    stop_token_ids: tuple[int, ...] = ()
+    top_p: float = 1.0  # nucleus sampling in rollouts; 1.0 = off (log-probs are always of the full softmax)
+    top_k: int = 0  # top-k sampling in rollouts; 0 = off
+    stop_token_ids: tuple[int, ...] = ()  # a rollout ends at any of these (the recipes pass the end-of-turn token)
     beta: float = 0.04  # k3 KL weight; 0 drops the reference model
+    # The k3 term times each token's ratio rho (differentiable, value 1 on-policy): the unbiased reverse-KL gradient
+    # of DeepSeek-V3.2, TRL's `use_bias_correction_kl` (on by default in TRL 1.20). false: the k3 term as in
+    # DeepSeekMath's GRPO, which Drive-R1 follows. It changes the gradient even at mu = 1.
+    kl_ratio_correction: bool = False
     epsilon: float = 0.2  # lower clip: rho >= 1 - epsilon
     epsilon_high: float | None = None  # upper clip: rho <= 1 + epsilon_high; None = epsilon (DAPO uses 0.28)
     log_ratio_clamp: float = 20.0  # |log rho| and |ref - logp| are clamped to this before exp

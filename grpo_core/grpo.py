@@ -92,7 +92,7 @@ def grpo_update(policy: Any, ctx: Any, b: RolloutBatch, cfg: GRPOConfig, denom: 
         ref = None if b.ref_logp is None else b.ref_logp[sl]
         tok_loss, s = grpo_token_loss(
             logp, old, ref, b.advantages[sl], mask, cfg.beta, cfg.epsilon, cfg.eps_high, cfg.log_ratio_clamp,
-            None if b.kl_weight is None else b.kl_weight[sl],
+            None if b.kl_weight is None else b.kl_weight[sl], cfg.kl_ratio_correction,
         )
         loss = aggregate_loss(tok_loss, mask, cfg.loss_type, denom)
         loss.backward()

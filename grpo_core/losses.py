@@ -175,12 +175,15 @@ def grpo_token_loss(
     eps_high: float = 0.2,
     clamp: float = 20.0,
     kl_weight: torch.Tensor | None = None,  # [B, T] float, optional
+    kl_ratio_correction: bool = False,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Per-token GRPO loss [B, T] = clipped surrogate + beta * w * k3, plus masked *sums* for exact metric reduction.
 
     `kl_weight` (w, default 1 everywhere) scales the KL term token by token, so that chosen tokens are held closer to
-    the reference than the rest. The sums (`kl`, `clip_low`, `clip_high`, `tokens`) are detached and unweighted;
-    divide by the reduced `tokens` for means.
+    the reference than the rest. `kl_ratio_correction` multiplies the KL term by the token's ratio
+    rho = pi_theta / pi_old, with its gradient (DeepSeek-V3.2's unbiased reverse-KL gradient; TRL's
+    `use_bias_correction_kl`): on-policy rho is 1 but d(rho * k3) = k3 * dlogp + dk3. The sums (`kl`, `clip_low`,
+    `clip_high`, `tokens`) are detached and unweighted; divide by the reduced `tokens` for means.
     """
     loss, low, high = clipped_surrogate(logp, old_logp, advantages, eps_low, eps_high, clamp)
     sums: dict[str, torch.Tensor] = {}
@@ -188,7 +191,8 @@ def grpo_token_loss(
         if ref_logp is None:
             raise ValueError("beta != 0 needs reference log-probs")
         kl = k3_kl(logp, ref_logp, clamp)
-        loss = loss + beta * (kl if kl_weight is None else kl * kl_weight)
+        term = kl * torch.exp(log_ratio(logp, old_logp, clamp)) if kl_ratio_correction else kl
+        loss = loss + beta * (term if kl_weight is None else term * kl_weight)
         sums["kl"] = masked_sum(kl.detach(), mask)
     else:
         sums["kl"] = logp.new_zeros(())

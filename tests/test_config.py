@@ -61,3 +61,31 @@ def test_round_trip_through_toml(tmp_path):
     assert load_config(Outer, p) == cfg
     assert load_config(Outer, None) != cfg
     assert any("inner.lr = 0.001  # learning rate" in line for line in describe(Outer))
+
+
+@dataclasses.dataclass
+class Commented:
+    # a comment block above the field
+    # that runs over two lines
+    above: int = 1
+    both: int = 2  # the trailing comment wins
+    # not a field's: a blank line follows
+
+    none: int = 3
+
+
+def test_describe_reads_the_comment_above_a_field_when_it_has_no_trailing_one():
+    lines = describe(Commented)
+    assert "  above = 1  # a comment block above the field that runs over two lines" in lines
+    assert "  both = 2  # the trailing comment wins" in lines
+    assert "  none = 3  # " in lines
+
+
+def test_every_key_of_every_recipe_and_the_pipeline_is_documented():
+    from drive_r1.pipeline import PipelineConfig
+    from drive_r1.recipes.grpo import GRPORecipe
+    from drive_r1.recipes.sft import SFTRecipe
+
+    for cls in (GRPORecipe, SFTRecipe, PipelineConfig):
+        bare = [line for line in describe(cls) if line.rstrip().endswith("#")]
+        assert not bare, f"{cls.__name__}: keys without a comment: {bare}"

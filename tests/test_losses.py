@@ -150,6 +150,26 @@ def test_kl_weight_scales_the_kl_term_token_by_token_and_not_the_metric():
     assert torch.equal(plain, ones)
 
 
+def test_kl_ratio_correction_multiplies_the_kl_term_by_the_ratio_with_its_gradient():
+    # p = 0.5, p_ref = 0.25: k3 = 0.5 - ln 0.5 - 1; d k3 / d logp = 1 - p_ref / p = 0.5
+    k3 = 0.5 - math.log(0.5) - 1.0
+    ref = torch.log(torch.tensor([[0.25, 0.25]]))
+    mask = torch.tensor([[True, True]])
+    for old_p, ratio in ((0.5, 1.0), (0.25, 2.0)):  # on-policy, and a token the policy has doubled
+        grads = []
+        for corrected in (False, True):
+            logp = torch.log(torch.tensor([[0.5, 0.5]])).requires_grad_()
+            old = torch.log(torch.tensor([[old_p, old_p]]))
+            loss, sums = grpo_token_loss(logp, old, ref, torch.tensor([0.0]), mask, beta=1.0,
+                                         kl_ratio_correction=corrected)  # A = 0: the KL term alone
+            assert loss.squeeze(0).tolist() == pytest.approx([k3 * (ratio if corrected else 1.0)] * 2, abs=1e-6)
+            assert sums["kl"].item() == pytest.approx(2 * k3, abs=1e-6)  # the logged KL is k3 either way
+            loss.sum().backward()
+            grads.append(logp.grad[0, 0].item())
+        # d(rho * k3) = rho * (k3 + d k3): even on-policy (rho = 1) the correction adds k3 to the gradient
+        assert grads == pytest.approx([0.5, ratio * (k3 + 0.5)], abs=1e-6)
+
+
 # ---- aggregation -------------------------------------------------------------------------------------------
 
 
