@@ -26,6 +26,9 @@ class SamplingParams:
     # With a grammar: the temperature of tokens drawn in any of its states but free text (state 0), in sampling and
     # in every log-prob. None = `temperature` everywhere.
     grammar_temperature: float | None = None
+    # Sampling only: the first row of every group is the greedy completion (argmax at each token, under the grammar),
+    # the others are drawn; every row's log-probs are those of the tempered policy (GRPOConfig.greedy_rollout).
+    greedy_first: bool = False
 
 
 @dataclass

@@ -110,6 +110,7 @@ def rollout(
         stop_token_ids=tuple(cfg.stop_token_ids),
         grammar=grammar,
         grammar_temperature=cfg.grammar_temperature,
+        greedy_first=cfg.greedy_rollout,
     )
     comp = policy.generate(ctx, g, params, gen)
     n = len(prompts) * g

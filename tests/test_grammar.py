@@ -197,6 +197,26 @@ def test_grammar_temperature_samples_the_block_cooler_and_its_log_probs_are_reco
         model.generate(ctx, 1, SamplingParams(max_new_tokens=4, grammar_temperature=0.5))
 
 
+def test_greedy_first_row_is_the_greedy_plan_under_the_grammar():
+    model, tok = _model(1)
+    g = tokenizer_grammar(tok)
+    open_id = tok.token_id(TRAJ_OPEN)
+    g.allowed[FREE] = False  # test only: the block first (a random model rarely opens it; greedy text loops)
+    g.allowed[FREE, open_id] = True
+    ids = encode_prompt(tok, [{"role": "user", "content": "plan the next three seconds"}], 0)
+    ctx = model.prepare([VLMPrompt(ids, None), VLMPrompt(ids[:-2], None)])
+    stops = stop_token_ids(tok)
+    out = model.generate(ctx, 3, SamplingParams(max_new_tokens=160, temperature=1.0, stop_token_ids=stops,
+                                                grammar=g, greedy_first=True), torch.Generator().manual_seed(3))
+    greedy = model.generate(ctx, 1, SamplingParams(max_new_tokens=160, greedy=True, stop_token_ids=stops, grammar=g))
+    assert bool(greedy.finished.all())
+    for p in range(2):
+        n = int(greedy.lengths[p])
+        assert int(out.lengths[3 * p]) == n and torch.equal(out.ids[3 * p, :n], greedy.ids[p, :n]), p
+        assert parse_output(tok.decode(out.ids[3 * p, :n].tolist(), skip_special_tokens=False)).points is not None
+    assert not torch.equal(out.ids[1], out.ids[0])
+
+
 def test_constrained_grpo_trains_and_every_rollout_parses():
     from grpo_core.config import GRPOConfig
     from grpo_core.dist import init_distributed

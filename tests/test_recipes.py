@@ -179,6 +179,24 @@ def test_grpo_under_torchrun_same_metrics_structure(world, tmp_path):
     assert (tmp_path / "two" / "model" / "model.safetensors").is_file()
 
 
+def test_a_runs_saved_config_run_again_with_another_out_trains_a_new_run(world, tmp_path):
+    """The saved config.toml keeps `train.out_dir` as given (empty), so running it again with `--set out=...`
+    starts a run in the new directory instead of resuming, and overwriting, the first run's checkpoints."""
+    first = tmp_path / "first"
+    _grpo(world, first, 1)
+    saved = (first / "config.toml").read_text()
+    assert 'out_dir = ""' in saved
+    before = (first / "model" / "model.safetensors").read_bytes()
+    second = tmp_path / "second"
+    proc = cli("train", "grpo", "--config", str(first / "config.toml"), "--set", f"out={second}",
+               "--set", "train.greedy_rollout=true")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "resumed" not in proc.stdout + proc.stderr
+    assert len((second / "train" / "metrics.jsonl").read_text().splitlines()) == 2  # both steps ran here
+    assert (first / "model" / "model.safetensors").read_bytes() == before
+    assert "greedy_rollout = true" in (second / "config.toml").read_text()
+
+
 def test_held_out_sampled_reward_is_drawn_alike_in_every_check(world, tmp_path, monkeypatch):
     """eval_samples: G completions per held-out sample, drawn as the rollouts are and seeded by position, not by
     step, so a check of the same policy draws the same completions, and a moved policy other ones. (A random micro

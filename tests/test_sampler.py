@@ -137,6 +137,30 @@ def test_top_k_1_is_greedy(setup):
     assert torch.equal(greedy.ids, top1.ids)
 
 
+def test_greedy_first_decodes_each_groups_first_row_greedily_and_samples_the_rest(setup):
+    # GRPO's greedy_rollout: row p*G is the greedy completion of prompt p; its log-probs (like the sampled rows')
+    # are those of the tempered softmax, as the engine recomputes them; the other rows are the seed's draws.
+    model, _, prompts = setup
+    ctx = model.prepare(prompts)
+    temp = 0.8
+    stops = tuple(range(STOP, STOP + 60))
+    params = SamplingParams(max_new_tokens=12, temperature=temp, stop_token_ids=stops, greedy_first=True)
+    out = model.generate(ctx, 4, params, torch.Generator().manual_seed(3))
+    greedy = model.generate(ctx, 1, SamplingParams(max_new_tokens=12, greedy=True, stop_token_ids=stops))
+    for p in range(3):
+        n = int(greedy.lengths[p])
+        assert int(out.lengths[4 * p]) == n and torch.equal(out.ids[4 * p, :n], greedy.ids[p, :n]), p
+    assert not any(torch.equal(out.ids[4 * p + 1], out.ids[4 * p]) for p in range(3))  # the rest are draws
+    rows = torch.arange(3).repeat_interleave(4)
+    with torch.no_grad():
+        h = model.completion_hidden(ctx, rows, out.ids, out.mask)
+    logp = torch.log_softmax(h @ model.output_embedding().T / temp, -1).gather(-1, out.ids[..., None])[..., 0]
+    assert (logp[out.mask] - out.logprobs[out.mask]).abs().max().item() < 1e-5
+    plain = model.generate(ctx, 4, SamplingParams(max_new_tokens=12, temperature=temp, stop_token_ids=stops),
+                           torch.Generator().manual_seed(3))
+    assert not torch.equal(plain.ids[0::4], out.ids[0::4])  # without it the first rows are draws too
+
+
 def test_filter_logits_hand_values():
     logits = torch.tensor([[math.log(0.5), math.log(0.3), math.log(0.15), math.log(0.05)]])
     keep = lambda x: torch.isfinite(x)[0].tolist()  # noqa: E731

@@ -37,6 +37,10 @@ class SamplingParams:
     # Sampling only, with a grammar: the temperature of the tokens drawn in any grammar state but free text (the
     # constrained block, drive-r1's waypoint list); the log-probs use it there too. None = `temperature` everywhere.
     grammar_temperature: float | None = None
+    # Sampling only: the first row of every group is decoded greedily (argmax at each token, under the grammar when
+    # there is one) and the others are sampled. Its log-probs are still those of softmax(logits / temperature), the
+    # policy the others are drawn from. GRPO's `greedy_rollout`.
+    greedy_first: bool = False
 
 
 @dataclass
@@ -97,11 +101,13 @@ def sample_tokens(
     generator: torch.Generator | None,
     numbers: tuple[torch.Tensor, torch.Tensor] | None = None,
     row_temperature: torch.Tensor | None = None,
+    argmax_rows: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """logits [B, V] -> (token [B] long, its log-prob [B] float32 under softmax(logits / T)).
 
     numbers: `number_table(params.number_values)`; greedy rows then choose number tokens by `median_number_tokens`.
-    row_temperature: [B, 1], each row's own T when sampling (`grammar_temperature`); None = the params' one."""
+    row_temperature: [B, 1], each row's own T when sampling (`grammar_temperature`); None = the params' one.
+    argmax_rows: [B] bool, when sampling: these rows take the argmax instead of a draw (`greedy_first`)."""
     temp = sampling_temperature(params)
     if row_temperature is not None and not params.greedy:
         temp = row_temperature
@@ -113,6 +119,8 @@ def sample_tokens(
             tok = median_number_tokens(scaled, tok, *numbers)
     else:
         tok = sample_categorical(filter_logits(scaled, params.top_k, params.top_p).softmax(-1), generator)
+        if argmax_rows is not None:
+            tok = torch.where(argmax_rows, scaled.argmax(-1), tok)
     return tok, logp_all.gather(-1, tok[:, None]).squeeze(-1)
 
 
@@ -244,13 +252,16 @@ def generate(
         grammar = grammar.to(dev)
         state = torch.zeros(batch, dtype=torch.long, device=dev)
     row_t = None
+    argmax_rows = None
+    if getattr(params, "greedy_first", False) and not params.greedy:
+        argmax_rows = torch.arange(batch, device=dev) % g == 0  # [B]: row p*G of each prompt's group
     steps = 0
     for t in range(new):
         if grammar is not None:
             logits = grammar.mask(logits, state)
             if block_t is not None:  # [B, 1]: the block's temperature in any state but free text
                 row_t = torch.where(state[:, None] != 0, block_t, sampling_temperature(params))
-        tok, logp = sample_tokens(logits, params, generator, numbers, row_t)
+        tok, logp = sample_tokens(logits, params, generator, numbers, row_t, argmax_rows)
         if grammar is not None:
             state = grammar.advance(state, tok)
         alive = ~finished

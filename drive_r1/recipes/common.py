@@ -7,6 +7,7 @@ prompts (the VLM reads their `input_ids` and `pixel_values`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ from data.text import (
     WAYPOINT_DECIMALS,
     format_user_prompt,
 )
-from drive_r1.config import ConfigError, load_config
+from drive_r1.config import ConfigError, load_config, to_toml
 from grpo_core.policy import Completions
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_image, load_pretrained, preset, save_pretrained
 from vlm.grammar import TokenGrammar, trajectory_grammar
@@ -213,6 +214,13 @@ def finish_run(env, model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: 
         save_run_model(model, tok, out, resolved_toml, state)
     barrier(env, "save")
     shutdown()
+
+
+def resolved_toml(recipe, given_out_dir: str) -> str:
+    """The recipe config to save with the run: every key resolved, except `train.out_dir`, kept as the user gave it.
+    Saved derived, it would point a copy of the config run with another `out` back at this run's checkpoints,
+    which the copy would then resume and overwrite."""
+    return to_toml(dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, out_dir=given_out_dir)))
 
 
 def save_run_model(model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: str,

@@ -19,7 +19,7 @@ import torch
 
 from data.cot import LONG_LABELS, cot_mode_of
 from data.schema import read_samples
-from drive_r1.config import ConfigError, to_toml
+from drive_r1.config import ConfigError
 from drive_r1.recipes.common import (
     DataSection,
     DrivePrompt,
@@ -33,6 +33,7 @@ from drive_r1.recipes.common import (
     plan_prompt,
     rank_zero,
     require,
+    resolved_toml,
     stop_token_ids,
     tokenizer_grammar,
 )
@@ -208,7 +209,8 @@ def run(recipe: GRPORecipe) -> list[dict]:
         recipe.train.stop_token_ids = stop_token_ids(tok)
     images = ImageStore(image_size_of(model))
     prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
-    recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
+    given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
+    recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
     reward_fn = make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode)
     kl_weight_fn = None
@@ -228,7 +230,7 @@ def run(recipe: GRPORecipe) -> list[dict]:
         eval_fn = make_eval_fn(tok, val[: recipe.eval_limit] if recipe.eval_limit else val, recipe, env)
     history = grpo_train(model, prompts, reward_fn, recipe.train, env, grammar=grammar, kl_weight_fn=kl_weight_fn,
                          eval_fn=eval_fn)
-    finish_run(env, model, tok, recipe.out, to_toml(recipe))
+    finish_run(env, model, tok, recipe.out, resolved_toml(recipe, given_out_dir))
     return history
 
 

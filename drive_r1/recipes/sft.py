@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 from data.schema import read_samples
 from data.text import WAYPOINT_DECIMALS, format_target
-from drive_r1.config import ConfigError, to_toml
+from drive_r1.config import ConfigError
 from drive_r1.recipes.common import (
     DataSection,
     DrivePrompt,
@@ -38,6 +38,7 @@ from drive_r1.recipes.common import (
     qa_messages,
     rank_zero,
     require,
+    resolved_toml,
     tokenizer_corpus,
 )
 from drive_r1.recipes.vision import answer_weights, detector_tasks, vision_train
@@ -142,7 +143,8 @@ def run(recipe: SFTRecipe) -> list[dict]:
     corpus = tokenizer_corpus(samples, recipe.model.waypoint_decimals or WAYPOINT_DECIMALS) if fresh_tokenizer else []
     model, tok = build_or_load(recipe.model, corpus)
     model.to(env.device)
-    recipe.train.out_dir = recipe.train.out_dir or f"{recipe.out}/train"
+    given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
+    recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
     if recipe.stage == "vision":
         tasks = detector_tasks(samples)
         if not tasks.questions:
@@ -155,7 +157,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
         if recipe.train.number_loss:  # the waypoints only: the CoT's numbers are labels (grpo_core/numbers.py)
             numbers = NumberTokens.from_vocab(lambda i: tok.decode([i]), tok.vocab_size, tok.token_id(TRAJ_OPEN))
         history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id, numbers=numbers)
-    finish_run(env, model, tok, recipe.out, to_toml(recipe))
+    finish_run(env, model, tok, recipe.out, resolved_toml(recipe, given_out_dir))
     return history
 
 
