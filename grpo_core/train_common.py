@@ -226,6 +226,14 @@ class Run:
 _RESUME_FREE = {"steps", "out_dir", "resume", "progress", "save_every", "keep_last", "eval_every"}  # may change on resume
 
 
+def config_changes(saved: dict, cfg: TrainConfig) -> list[str]:
+    """The keys (outside `_RESUME_FREE`) in which `cfg` differs from a checkpoint's saved config. A key the saved
+    config lacks (added to the engine after that run) counts at its default, the value that run had."""
+    now, default = to_dict(cfg), to_dict(type(cfg)())
+    return sorted(k for k in set(saved) | set(now)
+                  if k not in _RESUME_FREE and now.get(k) != saved.get(k, default.get(k)))
+
+
 def start_run(
     env: DistEnv,
     cfg: TrainConfig,
@@ -242,8 +250,7 @@ def start_run(
         run.step, run.cursor = int(doc["step"]), int(doc["data_cursor"])
         run.guard.consecutive, run.guard.total = doc["guard"]["consecutive"], doc["guard"]["total"]
         print0(f"resumed from {latest} at step {run.step}", env=env)
-        now = to_dict(cfg)
-        changed = sorted(k for k, v in doc.get("config", {}).items() if k not in _RESUME_FREE and now.get(k) != v)
+        changed = config_changes(doc.get("config", {}), cfg)
         if changed:
             print0(f"warning: config differs from the checkpoint's in {changed}; continuing with the new values", env=env)
     elif not cfg.fsdp:  # (fsdp.shard broadcast before sharding)

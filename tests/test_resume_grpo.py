@@ -135,3 +135,15 @@ if __name__ == "__main__":
     args = sys.argv[1:]
     die = int(args[args.index("--die-in-step") + 1]) if "--die-in-step" in args else None
     _script(args[0], die)
+
+
+def test_a_resumed_run_names_the_keys_its_config_changed_even_ones_the_checkpoint_lacks():
+    from grpo_core.config import GRPOConfig
+    from grpo_core.train_common import config_changes, to_dict
+
+    saved = to_dict(GRPOConfig())
+    assert config_changes(saved, GRPOConfig(steps=50, progress=False)) == []  # free to change on resume
+    assert config_changes(saved, GRPOConfig(lr=3e-6, beta=0.1)) == ["beta", "lr"]
+    older = {k: v for k, v in saved.items() if k != "greedy_rollout"}  # a run from before the key existed
+    assert config_changes(older, GRPOConfig()) == []  # it ran with the default
+    assert config_changes(older, GRPOConfig(greedy_rollout=True)) == ["greedy_rollout"]
