@@ -13,7 +13,7 @@ A step is the whole optimizer step: sampling, rewards, reference and policy log-
 TRL it is timed from the trainer's `on_step_begin` to `on_step_end` callbacks (its generation runs inside the
 step). The last line is JSON.
 
-    python -m bench.trl_race [--rounds 2] [--steps 2] [--threads 1] [--new-tokens 128]
+    python -m bench.trl_race [--rounds 2] [--steps 2] [--threads 1] [--new-tokens 128] [--preset small|micro]
 
 Needs the `bench` extra (`make bench-setup`: transformers, trl).
 """
@@ -141,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--group", type=int, default=6)
     ap.add_argument("--prompt-lens", default=DEFAULT_PROMPT_LENS, help="comma-separated prompt lengths")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads for both engines (default 1)")
+    ap.add_argument("--preset", choices=("small", "micro"), default="small",
+                    help="the LM's size: small (the anchor's, default) or micro (a quick check that the race runs)")
     args = ap.parse_args(argv)
     try:
         import trl  # noqa: F401
@@ -151,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     env = init_distributed("cpu")
     torch.manual_seed(0)
-    cfg = preset("small", text_only=True)
+    cfg = preset(args.preset, text_only=True)
     cfg.pad_token_id = PAD_ID
     model = VLM(cfg).init_weights()
     hf = hf_from_ours(model)
@@ -174,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         "ours_step_s": round(med["ours"], 3), "trl_step_s": round(med["trl"], 3),
         "speedup": round(med["trl"] / med["ours"], 2),
         "ours_runs": [round(x, 3) for x in times["ours"]], "trl_runs": [round(x, 3) for x in times["trl"]],
-        "batch": len(ps) * args.group, "new_tokens": args.new_tokens, "prompt_lengths": [len(p) for p in ps],
+        "preset": args.preset, "batch": len(ps) * args.group, "new_tokens": args.new_tokens, "prompt_lengths": [len(p) for p in ps],
         "threads": torch.get_num_threads(), "torch": torch.__version__, "trl": trl.__version__,
         "transformers": transformers.__version__, "machine": platform.processor() or platform.machine(),
     }))
