@@ -63,9 +63,9 @@ class GRPOConfig(TrainConfig):
     # constrained block (every state but free text). Lower than `temperature`, the block is sampled nearer its
     # greedy choice while the free text around it explores as before. None = `temperature` everywhere.
     grammar_temperature: float | None = None
-    # The first rollout of every group is the greedy completion (argmax at each token, under the grammar), the other
-    # G - 1 are sampled; it is scored, normalised and trained like them. The group's baseline then includes the plan
-    # an eval decodes, and the update raises or lowers that plan by how it compares with the samples. false: the
+    # The first rollout of every group is the greedy completion (argmax at each token, under the grammar if any), the
+    # other G - 1 are sampled; it is scored, normalised and trained like them. The group's baseline then includes the
+    # plan an eval decodes, and the update raises or lowers that plan by how it compares with the samples. false: the
     # paper's G sampled rollouts.
     greedy_rollout: bool = False
     top_p: float = 1.0  # nucleus sampling in rollouts; 1.0 = off (log-probs are always of the full softmax)
