@@ -91,7 +91,7 @@ def run_trl(hf_model, ps: list[list[int]], args) -> list[float]:
     for t, p in zip(texts, ps):
         if tok(t)["input_ids"] != p:
             raise RuntimeError("the word tokenizer does not give back the prompt ids")
-    lengths: list[float] = []
+    lengths: list[int] = []
 
     def reward(prompts, completions, completion_ids, **kw):
         lengths.extend(len(c) for c in completion_ids)

@@ -46,13 +46,13 @@ def setup(tmp_path_factory):
     mask = torch.arange(T_MAX)[None] < lengths[:, None]  # [B, T] prefix masks
     ids = ids.masked_fill(~mask, 0)
     tok = word_tokenizer(cfg.lm.vocab_size)
-    args = dict(
+    args = TRLConfig(
         output_dir=str(out / "run"), per_device_train_batch_size=len(lengths), num_generations=G,
         max_completion_length=T_MAX, temperature=TEMP, beta=BETA, epsilon=EPS, epsilon_high=EPS_HIGH,
         use_cpu=True, bf16=False, report_to=[], disable_dropout=True, model_init_kwargs={"dtype": torch.float32},
-    )
+    )  # loss_type and use_bias_correction_kl are set per test case
     trainer = GRPOTrainer(model=str(out / "model"), reward_funcs=lambda **kw: [0.0] * len(kw["prompts"]),
-                          args=TRLConfig(**args, loss_type="grpo"), processing_class=tok,
+                          args=args, processing_class=tok,
                           train_dataset=Dataset.from_dict({"prompt": ["t16"] * len(lengths)}))
 
     # one rollout batch: advantages, old log-probs that differ from the current ones, reference log-probs
@@ -82,15 +82,15 @@ def setup(tmp_path_factory):
         "completion_mask": mask.long(), "advantages": adv, "old_per_token_logps": old, "ref_per_token_logps": ref,
         "num_items_in_batch": mask.sum(),
     }
-    return ours, ctx, batch, trainer, inputs, args
+    return ours, prompts, batch, trainer, inputs
 
 
-def our_grads(ours, ctx, batch, loss_type, kl_ratio_correction):
+def our_grads(ours, prompts, batch, loss_type, kl_ratio_correction):
     cfg = GRPOConfig(mu=2, beta=BETA, epsilon=EPS, epsilon_high=EPS_HIGH, temperature=TEMP, loss_type=loss_type,
                      max_new_tokens=T_MAX, group_size=G, micro_batch_size=G,  # two micro-batches of one group
                      kl_ratio_correction=kl_ratio_correction)
     model = copy.deepcopy(ours).train()
-    ctx = model.prepare([VLMPrompt(x.tolist()) for x in ctx.input_ids])
+    ctx = model.prepare([VLMPrompt(p) for p in prompts])
     denom = loss_denominator(loss_type, batch.ids.shape[0], int(batch.loss_mask.sum()), T_MAX)
     sums = Sums()
     grpo_update(model, ctx, batch, cfg, denom, sums)
@@ -101,7 +101,7 @@ def our_grads(ours, ctx, batch, loss_type, kl_ratio_correction):
 @pytest.mark.parametrize("kl_ratio_correction", [False, True], ids=["k3", "k3-times-ratio"])
 @pytest.mark.parametrize("loss_type", ["grpo", "dapo", "dr_grpo"])
 def test_our_update_is_trls_on_the_same_batch(setup, loss_type, kl_ratio_correction):
-    ours, ctx, batch, trainer, inputs, args = setup
+    ours, prompts, batch, trainer, inputs = setup
     trainer.loss_type = loss_type
     trainer.args.use_bias_correction_kl = kl_ratio_correction
     trainer.current_gradient_accumulation_steps = 1  # set by Trainer's loop, which this test does not run
@@ -111,7 +111,7 @@ def test_our_update_is_trls_on_the_same_batch(setup, loss_type, kl_ratio_correct
     trl_loss = trainer._compute_loss(model, inputs)
     trl_loss.backward()
     trl_grads = {n: p.grad for n, p in model.named_parameters()}
-    loss, grads = our_grads(ours, ctx, batch, loss_type, kl_ratio_correction)
+    loss, grads = our_grads(ours, prompts, batch, loss_type, kl_ratio_correction)
 
     assert loss == pytest.approx(trl_loss.item(), rel=1e-5, abs=1e-8)
     assert set(grads) == set(trl_grads)
