@@ -73,6 +73,38 @@ def test_vlm_checkpoint_with_image_round_trips(tmp_path):
     assert res.stdout == tok.decode(comp) + "\n"
 
 
+def test_a_tiled_checkpoint_generates_from_its_tiles(tmp_path):
+    """A checkpoint saved with max_tiles = 6 reads a 16:9 --image as InternVL does: a 2x1 grid and the thumbnail,
+    three tiles' image tokens in the prompt (reference: the tiles made here with dynamic_preprocess)."""
+    from vlm.image import dynamic_preprocess, to_tensor
+
+    tok = tiny_tokenizer()
+    cfg = preset("micro", vocab_size=tok.vocab_size)
+    cfg.img_context_token_id, cfg.pad_token_id = tok.img_context_id, tok.pad_id
+    cfg.stop_token_ids, cfg.max_tiles = (tok.end_of_turn_id,), 6
+    torch.manual_seed(1)
+    model = VLM(cfg).init_weights(std=0.1).eval()
+    save_pretrained(model, tok, tmp_path / "ckpt")
+    Image.effect_mandelbrot((112, 63), (-2, -1, 1, 1), 50).convert("RGB").save(tmp_path / "cam.png")
+    prompt = "CAM_FRONT: <image>\nMission Goal: LEFT"
+    tiles = dynamic_preprocess(Image.open(tmp_path / "cam.png").convert("RGB"), max_num=6, image_size=56)
+    assert len(tiles) == 3
+    ids = encode_prompt(tok, [{"role": "user", "content": prompt}], [3 * cfg.image_tokens_per_image])
+    pix = torch.stack([to_tensor(t, 56) for t in tiles])
+    out = model.generate(model.prepare([VLMPrompt(ids, pix)]), 1,
+                         SamplingParams(max_new_tokens=12, greedy=True, stop_token_ids=cfg.stop_token_ids))
+    comp = out.ids[0, : out.lengths[0]].tolist()
+    comp = comp[:-1] if out.finished[0] else comp
+    res = _run("--model", str(tmp_path / "ckpt"), "--prompt", prompt, "--image", str(tmp_path / "cam.png"),
+               "--greedy", "--max-new-tokens", "12")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == tok.decode(comp) + "\n"
+    one = model.generate(model.prepare([VLMPrompt(encode_prompt(tok, [{"role": "user", "content": prompt}],
+                                                                cfg.image_tokens_per_image), pix[2:])]), 1,
+                         SamplingParams(max_new_tokens=12, greedy=True, stop_token_ids=cfg.stop_token_ids))
+    assert one.ids[0, : one.lengths[0]].tolist() != out.ids[0, : out.lengths[0]].tolist()  # the tiles matter
+
+
 def test_bad_input_gives_one_line_and_exit_2(hf_dir, tmp_path, capsys):
     d, _, _ = hf_dir
     bad_arch = tmp_path / "bad_arch"

@@ -22,7 +22,8 @@ from vlm_testlib import internvl_dir, phi3_llm_config
 
 from data.cot import cot_mode_of, parse_decision
 from data.schema import read_samples
-from drive_r1.recipes.common import ModelSection, build_or_load, save_run_model, tokenizer_corpus
+from drive_r1.recipes.common import ImageStore, ModelSection, build_or_load, save_run_model, tokenizer_corpus
+from vlm import load_pretrained
 
 REPO = Path(__file__).resolve().parent.parent
 PRESET = "configs/internvl2-4b-drivelm"
@@ -76,6 +77,8 @@ def test_nuscenes_and_drivelm_through_stage1_fast_slow_stage2_grpo_and_eval(tmp_
         keys = [k for k in before if k.startswith(prefix)]
         assert keys and any(not torch.equal(before[k], after[k]) for k in keys) == moved, prefix
     assert json.loads((runs / "stage1" / "model" / "config.json").read_text())["chat_template"] == "phi3"
+    stage1, _ = load_pretrained(runs / "stage1" / "model")
+    assert ImageStore.for_model(stage1).tile_counts(samples[0]) == [3]  # CAM_FRONT, 16:9: 2x1 tiles + thumbnail
     run("train", "sft", "--config", f"{PRESET}/nocot.toml", *sets(f"out={runs / 'nocot'}", f"data.train={train}",
         f"model.init={model('stage1')}"), *small, ranks=2)
     run("data", "fast-slow", "--model", model("nocot"), "--data", str(train), "--out", str(d / "stage2.jsonl"),
@@ -95,6 +98,8 @@ def test_nuscenes_and_drivelm_through_stage1_fast_slow_stage2_grpo_and_eval(tmp_
 
     for name in ("stage1", "nocot", "cot_mix", "grpo"):
         assert (runs / name / "model" / "model.safetensors").is_file(), name
+        # InternVL's fine-tune tiling, set once by stage 1 (the fixture's 64x36 images: 2x1 tiles + a thumbnail)
+        assert json.loads((runs / name / "model" / "config.json").read_text())["max_tiles"] == 6, name
     grpo = [json.loads(line) for line in (runs / "grpo" / "train" / "metrics.jsonl").read_text().splitlines()]
     assert len(grpo) == 2 and all(r["reward/total_mean"] == r["reward/total_mean"] for r in grpo)
     scores = {p.name: p for p in (runs / "eval").iterdir()}

@@ -163,7 +163,7 @@ def test_image_store_keeps_uint8_within_its_budget_and_gives_the_same_input(tmp_
         x = store.pixels(sample(*ks))
         assert torch.equal(x, torch.stack([reference(k) for k in ks]))  # bit-equal, evicted and read again or not
         assert store.bytes <= 2 * one and store.bytes == sum(t.numel() for t in store._cache.values())
-    assert list(store._cache) == [tmp_path / "1.png", tmp_path / "2.png"]  # the two most recently used
+    assert list(store._cache) == [(tmp_path / "1.png", 1), (tmp_path / "2.png", 1)]  # the two most recently used
     assert all(t.dtype == torch.uint8 for t in store._cache.values())
 
 

@@ -61,10 +61,15 @@ def read_config(path: Path) -> tuple[VLMConfig, str]:
         template = raw.get("template", "Hermes-2")
         if template not in INTERNVL_TEMPLATES:
             raise ValueError(f"{path}: template {template!r} is not supported (only {', '.join(INTERNVL_TEMPLATES)})")
+        if raw.get("dynamic_image_size", False) and raw.get("min_dynamic_patch", 1) != 1:
+            raise ValueError(f"{path}: min_dynamic_patch {raw['min_dynamic_patch']} is not supported (only 1)")
         vision = InternViTConfig.from_internvl(raw.get("vision_config", {}))
         lm = LM_CLASSES[llm_arch][0].from_hf(llm)
+        # InternVLChatConfig's defaults where the file is silent: no dynamic tiles, max_dynamic_patch 6, no thumbnail
+        tiles = int(raw.get("max_dynamic_patch", 6)) if raw.get("dynamic_image_size", False) else 1
         return VLMConfig(lm=lm, vision=vision, chat_template=INTERNVL_TEMPLATES[template],
-                         downsample_ratio=raw.get("downsample_ratio", 0.5)), ""
+                         downsample_ratio=raw.get("downsample_ratio", 0.5), max_tiles=tiles,
+                         use_thumbnail=bool(raw.get("use_thumbnail", False))), ""
     raise ValueError(
         f"{path}: unknown architecture {arch!r}; expected {ARCHITECTURE!r}, 'Qwen2ForCausalLM', 'Phi3ForCausalLM' or "
         "'InternVLChatModel'"

@@ -8,7 +8,7 @@ import torch
 
 from . import chat
 from .checkpoint import load_pretrained
-from .image import load_image
+from .image import load_tiles, normalise
 from .model import VLMPrompt
 from .sampler import SamplingParams
 
@@ -48,13 +48,16 @@ def main(argv: list[str]) -> int:
         raise ValueError(f"the prompt has {n_placeholders} {chat.IMAGE_PLACEHOLDER} placeholders but {len(args.image)} --image files were given")
     if args.image and cfg.vision is None:
         raise ValueError(f"{args.model}: text-only model, cannot take --image")
-    pixels = None
-    if args.image:
-        pixels = torch.stack([load_image(f, cfg.vision.image_size) for f in args.image])
+    pixels, image_tokens = None, []
+    if args.image:  # each image as the model's ViT tiles (one unless its config sets max_tiles)
+        budget = cfg.tiles_per_image(len(args.image))
+        tiles = [load_tiles(f, cfg.vision.image_size, budget, cfg.use_thumbnail) for f in args.image]
+        pixels = normalise(torch.cat(tiles))
+        image_tokens = [cfg.image_tokens_per_image * len(t) for t in tiles]
     messages = ([{"role": "system", "content": args.system}] if args.system is not None else []) + [
         {"role": "user", "content": prompt}
     ]
-    ids = chat.encode_prompt(tok, messages, cfg.image_tokens_per_image)
+    ids = chat.encode_prompt(tok, messages, image_tokens)
     context = cfg.lm.max_position_embeddings
     if len(ids) + args.max_new_tokens > context:
         raise ValueError(

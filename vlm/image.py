@@ -1,5 +1,9 @@
-"""Image preprocessing: RGB file -> resized, ImageNet-normalised tensor. The micro models use one tile per camera;
-`dynamic_preprocess` is InternVL's tiling for released checkpoints."""
+"""Image preprocessing: RGB file -> resized, ImageNet-normalised tensor, as one tile or as InternVL's dynamic tiles.
+
+`dynamic_preprocess` is InternVL's tiling (internvl_chat/internvl/train/dataset.py): the image is cut into the grid
+of at most `max_num` 448 px tiles whose aspect ratio is closest to its own, plus a thumbnail of the whole. With
+`max_num = 1` it is one tile, the image resized to the ViT's input, which is what the micro models and the CPU demo
+use."""
 
 from __future__ import annotations
 
@@ -37,13 +41,7 @@ def to_tensor(img: Image.Image, size: int) -> torch.Tensor:
 
 def load_rgb(path: str | os.PathLike, size: int) -> torch.Tensor:
     """Read an image file -> [3, size, size] uint8 RGB at `size` (`normalise` makes it the model's input)."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such image file")
-    try:
-        with Image.open(path) as img:
-            return resized_rgb(img, size)
-    except (OSError, SyntaxError) as e:  # Pillow raises these on corrupt or unknown formats
-        raise ValueError(f"{path}: cannot read image ({e})") from None
+    return load_tiles(path, size)[0]
 
 
 def load_image(path: str | os.PathLike, size: int) -> torch.Tensor:
@@ -51,14 +49,13 @@ def load_image(path: str | os.PathLike, size: int) -> torch.Tensor:
     return normalise(load_rgb(path, size))
 
 
-def dynamic_preprocess(
-    img: Image.Image, min_num: int = 1, max_num: int = 12, image_size: int = 448, use_thumbnail: bool = True
-) -> list[Image.Image]:
-    """InternVL dynamic tiling: pick the (cols, rows) grid with 1 <= cols*rows <= max_num whose aspect ratio is
-    closest to the image's (ties go to the later grid if the image area exceeds half the grid's), resize, crop the
-    tiles row-major, and add a thumbnail when there is more than one tile."""
-    w, h = img.size
-    aspect = w / h
+def tile_grid(width: int, height: int, max_num: int, image_size: int, min_num: int = 1) -> tuple[int, int]:
+    """InternVL's `find_closest_aspect_ratio`: the (cols, rows) grid with min_num <= cols*rows <= max_num whose
+    aspect ratio is closest to width / height. Grids are tried in order of tile count; on a tie the later one wins
+    if the image's area exceeds half the grid's (so a large image gets more tiles of the same shape)."""
+    if max_num < 1 or not 1 <= min_num <= max_num:
+        raise ValueError(f"tiles: need 1 <= min_num <= max_num, got min_num {min_num}, max_num {max_num}")
+    aspect = width / height
     grids = sorted(
         {(i, j) for n in range(min_num, max_num + 1) for i in range(1, n + 1) for j in range(1, n + 1)
          if min_num <= i * j <= max_num},
@@ -69,9 +66,24 @@ def dynamic_preprocess(
         diff = abs(aspect - g[0] / g[1])
         if diff < best_diff:
             best, best_diff = g, diff
-        elif diff == best_diff and w * h > 0.5 * image_size * image_size * g[0] * g[1]:
+        elif diff == best_diff and width * height > 0.5 * image_size * image_size * g[0] * g[1]:
             best = g
-    cols, rows = best
+    return best
+
+
+def tile_count(width: int, height: int, max_num: int, image_size: int, use_thumbnail: bool = True) -> int:
+    """How many tiles `dynamic_preprocess` gives an image of this size (each becomes the ViT's input once)."""
+    cols, rows = tile_grid(width, height, max_num, image_size)
+    n = cols * rows
+    return n + 1 if use_thumbnail and n > 1 else n
+
+
+def dynamic_preprocess(
+    img: Image.Image, min_num: int = 1, max_num: int = 12, image_size: int = 448, use_thumbnail: bool = True
+) -> list[Image.Image]:
+    """InternVL dynamic tiling: resize the image to its `tile_grid`, crop the tiles row-major, and add a thumbnail
+    (the whole image at `image_size`) when there is more than one tile."""
+    cols, rows = tile_grid(*img.size, max_num, image_size, min_num)
     resized = img.resize((image_size * cols, image_size * rows), Image.BICUBIC)
     tiles = []
     for k in range(cols * rows):
@@ -80,3 +92,36 @@ def dynamic_preprocess(
     if use_thumbnail and len(tiles) > 1:
         tiles.append(img.resize((image_size, image_size), Image.BICUBIC))
     return tiles
+
+
+def tiles_rgb(img: Image.Image, size: int, max_num: int = 1, use_thumbnail: bool = True) -> torch.Tensor:
+    """PIL image -> [n_tiles, 3, size, size] uint8 RGB: `dynamic_preprocess`'s tiles, in its order (one tile, the
+    image resized as `resized_rgb` does it, when max_num is 1)."""
+    img = img.convert("RGB")
+    if max_num == 1:
+        return resized_rgb(img, size)[None]
+    return torch.stack([resized_rgb(t, size) for t in dynamic_preprocess(img, 1, max_num, size, use_thumbnail)])
+
+
+def _open(path: str | os.PathLike):
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such image file")
+    try:
+        return Image.open(path)
+    except (OSError, SyntaxError) as e:  # Pillow raises these on corrupt or unknown formats
+        raise ValueError(f"{path}: cannot read image ({e})") from None
+
+
+def image_dims(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) from the file's header, without decoding the pixels."""
+    with _open(path) as img:
+        return img.size
+
+
+def load_tiles(path: str | os.PathLike, size: int, max_num: int = 1, use_thumbnail: bool = True) -> torch.Tensor:
+    """Read an image file -> [n_tiles, 3, size, size] uint8 RGB (`tiles_rgb`)."""
+    with _open(path) as img:
+        try:
+            return tiles_rgb(img, size, max_num, use_thumbnail)
+        except (OSError, SyntaxError) as e:  # a truncated file fails when its pixels are decoded
+            raise ValueError(f"{path}: cannot read image ({e})") from None

@@ -49,6 +49,16 @@ class VLMConfig:
     jump_token_id: int = -1
     jump_position: int = -1
     chat_template: str = "chatml"  # vlm.tokenizer.CHAT_TEMPLATES: "chatml" (InternVL2-1B, 2B) or "phi3" (4B)
+    # InternVL's dynamic tiling (`vlm.image.dynamic_preprocess`): a prompt's images share `max_tiles` ViT tiles,
+    # each image cut into at most max(1, max_tiles // n_images) of them, plus a thumbnail of the whole image when
+    # it has more than one and `use_thumbnail` (InternVL's fine-tune rule, internvl_chat_finetune.py; the
+    # released config.json's max_dynamic_patch / use_thumbnail). 1 = one tile per image, the image resized.
+    max_tiles: int = 1
+    use_thumbnail: bool = True
+
+    def tiles_per_image(self, n_images: int) -> int:
+        """The tile budget of each of a prompt's `n_images` images (before the thumbnail)."""
+        return max(1, self.max_tiles // max(n_images, 1))
 
     @property
     def image_tokens_per_image(self) -> int:
@@ -73,6 +83,8 @@ class VLMConfig:
             "chat_template": self.chat_template,
             "jump_token_id": self.jump_token_id,
             "jump_position": self.jump_position,
+            "max_tiles": self.max_tiles,
+            "use_thumbnail": self.use_thumbnail,
         }
 
     @classmethod
@@ -93,6 +105,8 @@ class VLMConfig:
                 chat_template=d.get("chat_template", "chatml"),
                 jump_token_id=int(d.get("jump_token_id", -1)),
                 jump_position=int(d.get("jump_position", -1)),
+                max_tiles=int(d.get("max_tiles", 1)),
+                use_thumbnail=bool(d.get("use_thumbnail", True)),
             )
         except TypeError as e:  # an unknown field name inside lm / vision
             raise ValueError(f"config.json: {e}") from None

@@ -29,12 +29,13 @@ from drive_r1.config import ConfigError, load_config, to_toml
 from grpo_core.policy import Completions
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_pretrained, preset, save_pretrained
 from vlm.grammar import TokenGrammar, trajectory_grammar
-from vlm.image import load_rgb, normalise
+from vlm.image import image_dims, load_tiles, normalise, tile_count
 from vlm.tokenizer import PAD, TRAJ_CLOSE, TRAJ_OPEN
 
 SYSTEM_PROMPT_QA = "You are a driving assistant. Answer each numbered question about the camera images briefly."
 IMAGE_MODES = ("real", "blank", "drop")
 IMAGE_CACHE_BYTES = 4 << 30  # per process: what ImageStore keeps of the decoded images
+MAX_TILES = 40  # the ceiling of model.max_tiles
 
 
 @dataclass
@@ -54,6 +55,10 @@ class ModelSection:
     # + k whatever the CoT before it, and the waypoints after it (0: where a no-CoT answer's are); -1: natural
     # positions, as released checkpoints run; saved with the model (VLMConfig.jump_position)
     trajectory_position: int = -2  # -2 = init's (fresh: -1); -1 = natural; k >= 0 = the prompt's length + k
+    # InternVL's dynamic tiling: the ViT tiles a prompt's images share (each image max(1, max_tiles // n_images),
+    # plus a thumbnail; VLMConfig.max_tiles), saved with the model; 0 = init's (fresh: 1, one tile an image; a
+    # released InternVL2 directory: its config.json's max_dynamic_patch, 12, when dynamic_image_size)
+    max_tiles: int = 0
 
 
 @dataclass
@@ -80,23 +85,55 @@ class DrivePrompt(VLMPrompt):
 
 
 class ImageStore:
-    """Loads each image at the model's input size and keeps the most recently used ones, as uint8 RGB, up to
-    `max_bytes` (IMAGE_CACHE_BYTES: every image of the built-in world at 112 px, 150 KB each as the model's float
-    input, is 38 KB here; nuScenes at 448 px, 0.6 MB an image, keeps about 7000 and reads the rest again)."""
+    """Loads each image as the model's ViT tiles (one, resized, unless `max_tiles` > 1: `vlm.image.tiles_rgb`) and
+    keeps the most recently used ones, as uint8 RGB, up to `max_bytes` (IMAGE_CACHE_BYTES: every image of the
+    built-in world at 112 px, 150 KB each as the model's float input, is 38 KB here; nuScenes at 448 px, 0.6 MB a
+    tile, keeps about 7000 tiles and reads the rest again)."""
 
-    def __init__(self, size: int, max_bytes: int | None = None) -> None:
+    def __init__(self, size: int, max_bytes: int | None = None, max_tiles: int = 1, use_thumbnail: bool = True) -> None:
+        if max_tiles < 1:
+            raise ValueError(f"ImageStore: max_tiles must be at least 1, got {max_tiles}")
         self.size = size
+        self.max_tiles = max_tiles
+        self.use_thumbnail = use_thumbnail
         self.max_bytes = IMAGE_CACHE_BYTES if max_bytes is None else max_bytes
-        self._cache: OrderedDict[Path, torch.Tensor] = OrderedDict()
+        self._cache: OrderedDict[tuple[Path, int], torch.Tensor] = OrderedDict()
+        self._dims: dict[Path, tuple[int, int]] = {}
         self.bytes = 0  # held now
 
-    def _rgb(self, path: Path) -> torch.Tensor:
-        rgb = self._cache.get(path)
+    @classmethod
+    def for_model(cls, model: VLM, max_bytes: int | None = None) -> ImageStore:
+        """The store that gives `model` its images as it was trained to see them (its size and tiling)."""
+        return cls(image_size_of(model), max_bytes, model.cfg.max_tiles, model.cfg.use_thumbnail)
+
+    def _budget(self, sample: PlanningSample) -> int:
+        return max(1, self.max_tiles // max(len(sample.images), 1))
+
+    def tile_counts(self, sample: PlanningSample) -> list[int]:
+        """ViT tiles per camera image of `sample`, in its order: 1 each without tiling; else from each file's size
+        (read from its header once), as `pixels` will cut it."""
+        if self.max_tiles == 1:
+            return [1] * len(sample.images)
+        budget = self._budget(sample)
+        counts = []
+        for p in sample.image_paths():
+            if p not in self._dims:
+                self._dims[p] = image_dims(p)
+            counts.append(tile_count(*self._dims[p], budget, self.size, self.use_thumbnail))
+        return counts
+
+    def image_tokens(self, sample: PlanningSample, per_tile: int) -> list[int]:
+        """The image-context tokens a prompt gives each of `sample`'s images (`per_tile` per ViT tile)."""
+        return [per_tile * n for n in self.tile_counts(sample)]
+
+    def _tiles(self, path: Path, budget: int) -> torch.Tensor:
+        key = (path, budget)
+        rgb = self._cache.get(key)
         if rgb is not None:
-            self._cache.move_to_end(path)
+            self._cache.move_to_end(key)
             return rgb
-        rgb = load_rgb(path, self.size)
-        self._cache[path] = rgb
+        rgb = load_tiles(path, self.size, budget, self.use_thumbnail)
+        self._cache[key] = rgb
         self.bytes += rgb.numel()
         while self.bytes > self.max_bytes and len(self._cache) > 1:
             _, old = self._cache.popitem(last=False)
@@ -104,15 +141,17 @@ class ImageStore:
         return rgb
 
     def pixels(self, sample: PlanningSample, mode: str = "real") -> torch.Tensor | None:
-        """[n_cameras, 3, S, S] normalised; `blank` gives the same shape with the ImageNet-mean colour (0 after
-        normalisation) so only the visual information is removed; `drop` gives None (no image tokens)."""
+        """[n_tiles, 3, S, S] normalised, every image's tiles in camera order (one tile a camera without tiling);
+        `blank` gives the same shape with the ImageNet-mean colour (0 after normalisation) so only the visual
+        information is removed; `drop` gives None (no image tokens)."""
         if mode not in IMAGE_MODES:
             raise ValueError(f"image mode {mode!r} is not one of {list(IMAGE_MODES)}")
         if mode == "drop" or not sample.images:
             return None
         if mode == "blank":
-            return torch.zeros(len(sample.images), 3, self.size, self.size)
-        return normalise(torch.stack([self._rgb(p) for p in sample.image_paths()]))
+            return torch.zeros(sum(self.tile_counts(sample)), 3, self.size, self.size)
+        budget = self._budget(sample)
+        return normalise(torch.cat([self._tiles(p, budget) for p in sample.image_paths()]))
 
 
 def plan_messages(sample: PlanningSample, cot: bool, with_images: bool, decimals: int = WAYPOINT_DECIMALS,
@@ -154,7 +193,7 @@ def plan_prompt(
     with_images = image_mode != "drop" and bool(sample.images)
     msgs = plan_messages(sample, cot, with_images=with_images, decimals=model.cfg.waypoint_decimals,
                          cv_plan=model.cfg.cv_plan_prompt)
-    ids = encode_prompt(tok, msgs, model.cfg.image_tokens_per_image)
+    ids = encode_prompt(tok, msgs, images.image_tokens(sample, model.cfg.image_tokens_per_image) if with_images else 0)
     return DrivePrompt(ids, None, sample, images if with_images else None, image_mode)
 
 
@@ -207,6 +246,8 @@ def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VL
         model.cfg.waypoint_decimals = section.waypoint_decimals
     if section.cv_plan:
         model.cfg.cv_plan_prompt = section.cv_plan == "yes"
+    if section.max_tiles:
+        model.cfg.max_tiles = section.max_tiles
     if section.trajectory_position != -2:
         model.cfg.jump_position = section.trajectory_position
         model.cfg.jump_token_id = tok.token_id(TRAJ_OPEN) if section.trajectory_position >= 0 else -1
@@ -217,7 +258,8 @@ def build_or_load(section: ModelSection, train_texts: Sequence[str]) -> tuple[VL
 
 
 def check_text_format(section: ModelSection) -> None:
-    """A ConfigError naming the key when `waypoint_decimals` or `cv_plan` has a value it cannot take."""
+    """A ConfigError naming the key when `waypoint_decimals`, `trajectory_position`, `max_tiles` or `cv_plan` has a
+    value it cannot take."""
     d = section.waypoint_decimals
     if not 0 <= d <= MAX_WAYPOINT_DECIMALS:
         raise ConfigError(f"config key 'model.waypoint_decimals': {d} is not 0 (the init's) "
@@ -225,6 +267,8 @@ def check_text_format(section: ModelSection) -> None:
     if section.trajectory_position < -2:
         raise ConfigError(f"config key 'model.trajectory_position': {section.trajectory_position} is not -2 (the "
                           "init's), -1 (natural) or a position k >= 0")
+    if not 0 <= section.max_tiles <= MAX_TILES:
+        raise ConfigError(f"config key 'model.max_tiles': {section.max_tiles} is not 0 (the init's) or 1 to {MAX_TILES}")
     if section.cv_plan not in ("", "yes", "no"):
         raise ConfigError(f"config key 'model.cv_plan': {section.cv_plan!r} is not "
                           "\"yes\", \"no\" or \"\" (the init's)")

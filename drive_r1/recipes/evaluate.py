@@ -26,7 +26,6 @@ from drive_r1.recipes.common import (
     IMAGE_MODES,
     ImageStore,
     decode_completions,
-    image_size_of,
     model_and_samples,
     plan_prompt,
     rank_zero,
@@ -108,7 +107,7 @@ def generate_predictions(
         raise ValueError("constrain and given_cot do not go together: the given prefix already opens the trajectory")
     rank, world = (env.rank, env.world_size) if env is not None else (0, 1)
     mine = list(range(rank, len(samples), world))
-    images = ImageStore(image_size_of(model))
+    images = ImageStore.for_model(model)
     device = model.output_embedding().device
     # on the device once, not once per batch
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(device) if constrain else None

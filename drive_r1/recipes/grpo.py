@@ -28,7 +28,6 @@ from drive_r1.recipes.common import (
     build_or_load,
     decode_completions,
     finish_run,
-    image_size_of,
     parse_recipe_args,
     plan_prompt,
     rank_zero,
@@ -165,7 +164,7 @@ def sampled_reward_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env
 
     def build(policy) -> dict:
         device = local(policy.output_embedding()).device  # a plain tensor or, under FSDP, a DTensor
-        images = ImageStore(image_size_of(policy))
+        images = ImageStore.for_model(policy)
         grammar = tokenizer_grammar(tok, policy.cfg.waypoint_decimals).to(device) if recipe.constrain_trajectory \
             else None
         params = SamplingParams(max_new_tokens=recipe.train.max_new_tokens, temperature=recipe.train.temperature,
@@ -207,7 +206,7 @@ def run(recipe: GRPORecipe) -> list[dict]:
     model.to(env.device)
     if not recipe.train.stop_token_ids:
         recipe.train.stop_token_ids = stop_token_ids(tok)
-    images = ImageStore(image_size_of(model))
+    images = ImageStore.for_model(model)
     prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
     given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
     recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"

@@ -28,7 +28,6 @@ from drive_r1.recipes.common import (
     ImageStore,
     completion_ids,
     decode_completions,
-    image_size_of,
     model_and_samples,
     qa_answer_text,
     qa_messages,
@@ -56,7 +55,7 @@ def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_ne
     """{nll, accuracy, by_domain: {domain: accuracy}, by_question: {question: accuracy}, recall: {question: mean
     recall over its answers}, n_pairs} over every QA pair of `samples`."""
     samples = [s for s in samples if s.qa]
-    images = ImageStore(image_size_of(model))
+    images = ImageStore.for_model(model)
     n_img = model.cfg.image_tokens_per_image
     device = model.output_embedding().device
     params = SamplingParams(max_new_tokens=max_new_tokens, greedy=True, stop_token_ids=(tok.end_of_turn_id,))
@@ -69,8 +68,8 @@ def qa_scores(model, tok, samples, image_mode: str, batch_size: int = 32, max_ne
     with torch.no_grad():
         for lo in range(0, len(samples), batch_size):
             chunk = samples[lo : lo + batch_size]
-            prompts = [DrivePrompt(encode_prompt(tok, qa_messages(s), n_img), images.pixels(s, image_mode), s)
-                       for s in chunk]
+            prompts = [DrivePrompt(encode_prompt(tok, qa_messages(s), images.image_tokens(s, n_img)),
+                                   images.pixels(s, image_mode), s) for s in chunk]
             ctx = model.prepare(prompts)
             ids, mask = pad_completions([completion_ids(tok, qa_answer_text(s)) for s in chunk], tok.pad_id, device)
             logp, _ = policy_logprobs(model, ctx, torch.arange(len(chunk), device=device), ids, mask, 1.0, 1024)

@@ -31,7 +31,6 @@ from drive_r1.recipes.common import (
     check_text_format,
     completion_ids,
     finish_run,
-    image_size_of,
     parse_recipe_args,
     plan_prompt,
     qa_answer_text,
@@ -100,14 +99,14 @@ def qa_target(tok, sample, pair_weight: dict[tuple[str, str], float]) -> tuple[l
 
 def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple]:
     """(prompt, completion ids) per example, and the ids' loss weights as a third item under `qa_balance`."""
-    images = ImageStore(image_size_of(model))
+    images = ImageStore.for_model(model)
     n_img = model.cfg.image_tokens_per_image
     examples = []
     pair_weight = answer_weights(samples, recipe.qa_balance) if recipe.stage == "qa" and recipe.qa_balance else {}
     for s in samples:
         if recipe.stage == "qa":
             if s.qa:
-                prompt = DrivePrompt(encode_prompt(tok, qa_messages(s), n_img), None, s, images if s.images else None)
+                prompt = DrivePrompt(encode_prompt(tok, qa_messages(s), images.image_tokens(s, n_img)), None, s, images if s.images else None)
                 if pair_weight:
                     examples.append((prompt, *qa_target(tok, s, pair_weight)))
                 else:
@@ -149,7 +148,10 @@ def run(recipe: SFTRecipe) -> list[dict]:
         tasks = detector_tasks(samples)
         if not tasks.questions:
             raise ConfigError(f"{recipe.data.train}: no QA question with a small answer set for stage 'vision'")
-        images = ImageStore(image_size_of(model))
+        if model.cfg.max_tiles > 1:
+            raise ConfigError(f"config key 'model.max_tiles': stage 'vision' reads one tile an image, the model has "
+                              f"{model.cfg.max_tiles}; set model.max_tiles = 1")
+        images = ImageStore.for_model(model)
         history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance)
     else:
         examples = build_examples(recipe, samples, tok, model)
