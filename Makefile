@@ -38,6 +38,7 @@ bench: bench-setup
 	$(PYTHON) -m bench.score
 	$(PYTHON) -m bench.grpo_step
 	$(PYTHON) -m bench.sft_step
+	$(PYTHON) -m bench.prefetch
 	$(PYTHON) -m bench.trl_race
 
 # The Drive-R1 pipeline on the built-in world (configs/$(PRESET)/). NPROC=2 runs each step under torchrun;

@@ -21,6 +21,7 @@ from grpo_core.dist import DistEnv, init_distributed, reduce_sums, shard_range
 from grpo_core.fsdp import check_even, gathered, local, shard
 from grpo_core.losses import aggregate_loss, grpo_token_loss, loss_denominator, masked_sum
 from grpo_core.metrics import MetricsLogger, Sums, mean_std, ratio
+from grpo_core.policy import prefetch
 from grpo_core.rollout import RewardFn, RolloutBatch, policy_logprobs, rollout
 from grpo_core.train_common import (
     advance_schedule,
@@ -208,6 +209,9 @@ def grpo_train(
         policy.eval()
         with torch.no_grad(), autocast(device, cfg.bf16), gathered(policy):
             ctx = policy.prepare(mine)
+            if run.step + 1 < cfg.steps:  # the next step's inputs load while this one computes
+                nxt = stream_take(len(prompts), run.cursor + cfg.prompts_per_step, cfg.prompts_per_step, cfg.seed)
+                prefetch(policy, [prompts[i] for i in nxt[lo:hi]])
             batch = rollout(env, policy, ctx, mine, reward_fn, cfg, run.step, sums, grammar, kl_weight_fn)
         if reward_names is None:
             reward_names = [k[len("reward/") : -len(".n")] for k in sorted(sums.s) if k.startswith("reward/")

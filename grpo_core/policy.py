@@ -67,3 +67,11 @@ class Policy(Protocol):
 
     def output_embedding(self) -> torch.Tensor:
         """The LM head weight [V, H]; log-probs are computed from hidden states in chunks against it."""
+
+
+def prefetch(policy: Any, prompts: Sequence[Any]) -> None:
+    """Ask `policy` to start loading `prompts`' inputs in the background, if it can (an optional
+    `prefetch(prompts)` method: the VLM reads the next batch's images while this step computes)."""
+    fn = getattr(policy, "prefetch", None)
+    if fn is not None:
+        fn(prompts)

@@ -23,6 +23,7 @@ from grpo_core.fsdp import check_even, local, shard
 from grpo_core.logprobs import completion_logprobs
 from grpo_core.losses import masked_sum
 from grpo_core.numbers import NumberTokens, number_token_loss
+from grpo_core.policy import prefetch
 from grpo_core.train_common import (
     autocast,
     build_optimizer,
@@ -113,6 +114,9 @@ def sft_train(
         weights = pad_weights([examples[i] for i in order], ids.shape[1], device, indices=order)
         with torch.no_grad(), autocast(device, cfg.bf16):
             ctx = policy.prepare(prompts)
+        if run.step + 1 < cfg.steps:  # the next step's inputs load while this one computes
+            nxt = stream_take(len(examples), run.cursor + cfg.batch_size, cfg.batch_size, cfg.seed)[lo:hi]
+            prefetch(policy, [examples[i][0] for i in nxt])
         n_tok = reduce_sums(env, {"tokens": mask.sum().item()})["tokens"]
         rows = torch.arange(len(order), device=device)
         policy.train()

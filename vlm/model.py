@@ -177,6 +177,10 @@ class VLMPrompt:
         them, so that a dataset's prompts need not hold every image at once."""
         return self.pixel_values
 
+    def prefetch(self) -> None:
+        """Start loading the images `pixels` will return, in the background, if this prompt loads them at all (a
+        subclass that reads files does; these already hold theirs)."""
+
 
 @dataclass
 class VLMContext:
@@ -272,6 +276,12 @@ class VLM(nn.Module):
         return hidden
 
     # ---- Policy protocol -------------------------------------------------------------------------------------
+    def prefetch(self, prompts: Sequence[VLMPrompt]) -> None:
+        """Let each of a coming batch's prompts start loading its images in the background (`VLMPrompt.prefetch`);
+        the training loops call it for the next step while this one computes."""
+        for p in prompts:
+            p.prefetch()
+
     def prepare(self, prompts: Sequence[VLMPrompt]) -> VLMContext:
         """Token ids to tensors, and the vision encoder run once over all the prompts' images when it is frozen. A
         trainable ViT is run where the features are used: with grad in training, else once and cached."""

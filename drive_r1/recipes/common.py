@@ -10,7 +10,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import threading
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -83,12 +85,20 @@ class DrivePrompt(VLMPrompt):
             return self.pixel_values
         return self.store.pixels(self.sample, self.image_mode)
 
+    def prefetch(self) -> None:
+        if self.pixel_values is None and self.store is not None and self.sample is not None and self.image_mode == "real":
+            self.store.prefetch(self.sample)
+
 
 class ImageStore:
     """Loads each image as the model's ViT tiles (one, resized, unless `max_tiles` > 1: `vlm.image.tiles_rgb`) and
     keeps the most recently used ones, as uint8 RGB, up to `max_bytes` (IMAGE_CACHE_BYTES: every image of the
     built-in world at 112 px, 150 KB each as the model's float input, is 38 KB here; nuScenes at 448 px, 0.6 MB a
-    tile, keeps about 7000 tiles and reads the rest again)."""
+    tile, keeps about 7000 tiles and reads the rest again).
+
+    `prefetch` reads a coming batch's images on a background thread (Pillow decodes and resizes without the GIL),
+    so a training step's forward and backward hide the next step's reading; `pixels` waits for an image that is
+    still being read, and raises its error (a missing or broken file) where it would have raised without it."""
 
     def __init__(self, size: int, max_bytes: int | None = None, max_tiles: int = 1, use_thumbnail: bool = True) -> None:
         if max_tiles < 1:
@@ -99,6 +109,9 @@ class ImageStore:
         self.max_bytes = IMAGE_CACHE_BYTES if max_bytes is None else max_bytes
         self._cache: OrderedDict[tuple[Path, int], torch.Tensor] = OrderedDict()
         self._dims: dict[Path, tuple[int, int]] = {}
+        self._lock = threading.Lock()  # guards _cache, bytes and _pending (the loader thread writes them)
+        self._pending: dict[tuple[Path, int], Future] = {}
+        self._loader: ThreadPoolExecutor | None = None  # started by the first prefetch
         self.bytes = 0  # held now
 
     @classmethod
@@ -126,19 +139,53 @@ class ImageStore:
         """The image-context tokens a prompt gives each of `sample`'s images (`per_tile` per ViT tile)."""
         return [per_tile * n for n in self.tile_counts(sample)]
 
-    def _tiles(self, path: Path, budget: int) -> torch.Tensor:
-        key = (path, budget)
-        rgb = self._cache.get(key)
-        if rgb is not None:
+    def _keep(self, key: tuple[Path, int], rgb: torch.Tensor) -> torch.Tensor:
+        """Cache `rgb` as `key`'s (under the lock), evicting the least recently used past the budget."""
+        if key in self._cache:  # read twice at once (a prefetch and a batch): keep one
             self._cache.move_to_end(key)
-            return rgb
-        rgb = load_tiles(path, self.size, budget, self.use_thumbnail)
+            return self._cache[key]
         self._cache[key] = rgb
         self.bytes += rgb.numel()
         while self.bytes > self.max_bytes and len(self._cache) > 1:
             _, old = self._cache.popitem(last=False)
             self.bytes -= old.numel()
         return rgb
+
+    def _load(self, key: tuple[Path, int]) -> torch.Tensor:
+        try:
+            rgb = load_tiles(key[0], self.size, key[1], self.use_thumbnail)
+            with self._lock:
+                return self._keep(key, rgb)
+        finally:
+            with self._lock:
+                self._pending.pop(key, None)
+
+    def _tiles(self, path: Path, budget: int) -> torch.Tensor:
+        key = (path, budget)
+        with self._lock:
+            rgb = self._cache.get(key)
+            if rgb is not None:
+                self._cache.move_to_end(key)
+                return rgb
+            pending = self._pending.get(key)
+        if pending is not None:
+            return pending.result()  # the loader's tensor, or its error raised here
+        rgb = load_tiles(path, self.size, budget, self.use_thumbnail)
+        with self._lock:
+            return self._keep(key, rgb)
+
+    def prefetch(self, sample: PlanningSample) -> None:
+        """Start reading `sample`'s images in the background (those not cached or already being read)."""
+        if not sample.images:
+            return
+        budget = self._budget(sample)
+        with self._lock:
+            if self._loader is None:
+                self._loader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="image-prefetch")
+            for p in sample.image_paths():
+                key = (p, budget)
+                if key not in self._cache and key not in self._pending:
+                    self._pending[key] = self._loader.submit(self._load, key)
 
     def pixels(self, sample: PlanningSample, mode: str = "real") -> torch.Tensor | None:
         """[n_tiles, 3, S, S] normalised, every image's tiles in camera order (one tile a camera without tiling);

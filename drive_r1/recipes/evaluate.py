@@ -117,15 +117,20 @@ def generate_predictions(
     model.eval()
     bar = tqdm(total=len(mine), desc=desc, unit="sample", disable=rank != 0 or not progress, leave=False)
     with torch.no_grad(), autocast(device, bf16):
-        for lo in range(0, len(mine), batch_size):
-            idx = mine[lo : lo + batch_size]
-            prompts = [plan_prompt(samples[i], tok, model, images, cot, image_mode) for i in idx]
+        batches = [mine[lo : lo + batch_size] for lo in range(0, len(mine), batch_size)]
+        coming = [plan_prompt(samples[i], tok, model, images, cot, image_mode) for i in batches[0]] if batches else []
+        for k, idx in enumerate(batches):
+            prompts = coming
             prefixes = [""] * len(idx)
             if given_cot is not None:
                 prefixes = [given_cot_prefix(samples[i], given_cot) for i in idx]
                 for p, pre in zip(prompts, prefixes):
                     p.input_ids = list(p.input_ids) + tok.encode(pre)
-            comp = model.generate(model.prepare(prompts), 1, params)
+            ctx = model.prepare(prompts)
+            coming = [plan_prompt(samples[i], tok, model, images, cot, image_mode)
+                      for i in (batches[k + 1] if k + 1 < len(batches) else [])]
+            model.prefetch(coming)  # the next batch's images load while this one generates
+            comp = model.generate(ctx, 1, params)
             for i, pre, text in zip(idx, prefixes, decode_completions(tok, comp)):
                 out[i] = pre + text
             bar.update(len(idx))
