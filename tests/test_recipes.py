@@ -421,3 +421,49 @@ def test_sft_and_grpo_under_torchrun_with_fsdp(world, tmp_path):
     assert ev[0][0]["eval/reward_total"] == pytest.approx(ev[1][0]["eval/reward_total"], rel=1e-6)
     # and so did the sampled draws (micro's eval_samples = 2), each rank its equal share
     assert ev[0][0]["eval/sampled_reward_total"] == pytest.approx(ev[1][0]["eval/sampled_reward_total"], rel=1e-6)
+
+
+def test_cap_examples_cuts_answers_and_leaves_out_prompts_that_fill_the_length():
+    from types import SimpleNamespace
+
+    from drive_r1.recipes.sft import cap_examples
+
+    def ex(n_prompt, n_answer, sid, weighted=False):
+        p = SimpleNamespace(input_ids=[1] * n_prompt, sample=SimpleNamespace(id=sid))
+        ids = list(range(10, 10 + n_answer))
+        return (p, ids, [0.5] * n_answer) if weighted else (p, ids)
+
+    examples = [ex(6, 3, "fits"), ex(6, 4, "exactly"), ex(6, 9, "cut", weighted=True), ex(10, 2, "full"),
+                ex(12, 1, "over")]
+    kept, cut, dropped = cap_examples(examples, 10)
+    assert [e[0].sample.id for e in kept] == ["fits", "exactly", "cut"] and dropped == ["full", "over"]
+    assert cut == 1 and kept[2][1] == [10, 11, 12, 13] and kept[2][2] == [0.5] * 4  # weights cut alike
+    assert kept[0] is examples[0] and kept[1] is examples[1]  # what fits is untouched
+    assert cap_examples(examples, 100) == (examples, 0, [])
+
+
+def test_max_seq_len_in_a_run_says_what_it_cut_and_refuses_a_length_no_prompt_fits(world, tmp_path):
+    from drive_r1.recipes.common import ImageStore, plan_prompt
+    from vlm import load_pretrained
+
+    model, tok = load_pretrained(world / "init" / "model")
+    longest = max(len(plan_prompt(s, tok, model, ImageStore.for_model(model), cot=True).input_ids)
+                  for s in read_samples(world / "train.jsonl"))
+    base = ("train", "sft", "--config", "configs/micro/stage2.toml", "--set", f"data.train={world / 'train.jsonl'}",
+            "--set", f"model.init={world / 'init' / 'model'}", "--set", "target=long", "--set", "train.steps=1",
+            "--set", "train.progress=false")
+    run = cli(*base, "--set", f"out={tmp_path / 'cut'}", "--set", f"max_seq_len={longest + 3}")
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "12 answers cut to fit max_seq_len" in run.stderr and "0 examples left out" in run.stderr, run.stderr
+    one_line_error(cli(*base, "--set", f"out={tmp_path / 'none'}", "--set", "max_seq_len=20"), "'max_seq_len'",
+                   "every prompt")
+    one_line_error(cli(*base, "--set", f"out={tmp_path / 'neg'}", "--set", "max_seq_len=-1"), "max_seq_len")
+
+
+def test_tiles_in_the_vision_stage_are_a_one_line_error(world, tmp_path):
+    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
+                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
+                       "model.max_tiles=4"), "model.max_tiles", "stage 'vision'")
+    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
+                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
+                       "model.max_tiles=99"), "model.max_tiles", "99")

@@ -16,6 +16,7 @@ Writes OUT/model (checkpoint), OUT/config.toml (resolved config) and OUT/train/m
 from __future__ import annotations
 
 import random
+import sys
 from bisect import bisect_left
 from dataclasses import dataclass, field
 
@@ -69,6 +70,10 @@ class SFTRecipe:
     # blocked-lane question of val; with it, it says them, and says the rare answer of other questions too often
     # (docs/EXPERIMENTS.md, "Rare facts in stage-1"). Off in every preset.
     qa_balance: float = 0.0  # stage qa: answer-token loss weight (its count)^-qa_balance per question; 0 = off
+    # Longest example, prompt (image tokens included) and answer, in tokens, as InternVL's --max_seq_length: a
+    # longer answer loses its tail, and an example whose prompt alone reaches it is left out; how many of each is
+    # said on stderr. 0 = the model's context (max_position_embeddings).
+    max_seq_len: int = 0  # tokens per example, prompt + answer; 0 = the model's context
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
     train: SFTConfig = field(default_factory=lambda: SFTConfig(lr=1e-3, steps=200, batch_size=16, warmup_steps=10),
@@ -81,6 +86,8 @@ class SFTRecipe:
             raise ValueError(f"target {self.target!r} is not one of {list(TARGETS)}")
         if not 0.0 <= self.image_dropout <= 1.0:
             raise ValueError(f"image_dropout must be in [0, 1], got {self.image_dropout}")
+        if self.max_seq_len < 0:
+            raise ValueError(f"max_seq_len must be 0 (the model's context) or a token count, got {self.max_seq_len}")
         for key in ("vision_balance", "qa_balance"):
             if not 0.0 <= getattr(self, key) <= 1.0:
                 raise ValueError(f"{key} must be in [0, 1], got {getattr(self, key)}")
@@ -95,6 +102,23 @@ def qa_target(tok, sample, pair_weight: dict[tuple[str, str], float]) -> tuple[l
     breaks = [i for i, c in enumerate(text) if c == "\n"]  # a newline token belongs to the line it ends
     weights = [line_w[min(bisect_left(breaks, start), len(line_w) - 1)] for start, _ in spans]
     return ids + [tok.end_of_turn_id], weights + [1.0]
+
+
+def cap_examples(examples: list[tuple], max_len: int) -> tuple[list[tuple], int, list[str]]:
+    """Examples (prompt, ids[, weights]) fitted to `max_len` tokens of prompt + answer: a longer answer is cut at
+    the end (its weights with it); an example whose prompt leaves no answer token is left out. Returns (the kept
+    examples, how many were cut, the ids of the samples left out)."""
+    kept, cut, dropped = [], 0, []
+    for e in examples:
+        room = max_len - len(e[0].input_ids)
+        if room < 1:
+            dropped.append(e[0].sample.id if getattr(e[0], "sample", None) is not None else "?")
+            continue
+        if len(e[1]) > room:
+            e = (e[0], *(part[:room] for part in e[1:]))
+            cut += 1
+        kept.append(e)
+    return kept, cut, dropped
 
 
 def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple]:
@@ -128,6 +152,21 @@ def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple]:
     return examples
 
 
+def fit_length(recipe: SFTRecipe, examples: list[tuple], model, say: bool = True) -> list[tuple]:
+    """`cap_examples` at the recipe's max_seq_len (or the model's context), said on stderr when it changed any
+    (`say`: rank 0 only under torchrun)."""
+    max_len = recipe.max_seq_len or model.cfg.lm.max_position_embeddings
+    examples, cut, dropped = cap_examples(examples, max_len)
+    if not examples:
+        raise ConfigError(f"config key 'max_seq_len': every prompt of {recipe.data.train} has {max_len} tokens or "
+                          "more; raise it")
+    if say and (cut or dropped):
+        print(f"{recipe.data.train}: {cut} answers cut to fit max_seq_len {max_len}, {len(dropped)} examples left "
+              f"out whose prompt alone reaches it{' (first: sample ' + dropped[0] + ')' if dropped else ''}",
+              file=sys.stderr)
+    return examples
+
+
 def run(recipe: SFTRecipe) -> list[dict]:
     require(recipe.out, "out")
     samples = read_samples(require(recipe.data.train, "data.train"), check_images=True)
@@ -145,16 +184,16 @@ def run(recipe: SFTRecipe) -> list[dict]:
     given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
     recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
     if recipe.stage == "vision":
-        tasks = detector_tasks(samples)
-        if not tasks.questions:
-            raise ConfigError(f"{recipe.data.train}: no QA question with a small answer set for stage 'vision'")
         if model.cfg.max_tiles > 1:
             raise ConfigError(f"config key 'model.max_tiles': stage 'vision' reads one tile an image, the model has "
                               f"{model.cfg.max_tiles}; set model.max_tiles = 1")
+        tasks = detector_tasks(samples)
+        if not tasks.questions:
+            raise ConfigError(f"{recipe.data.train}: no QA question with a small answer set for stage 'vision'")
         images = ImageStore.for_model(model)
         history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance)
     else:
-        examples = build_examples(recipe, samples, tok, model)
+        examples = fit_length(recipe, build_examples(recipe, samples, tok, model), model, env.is_main)
         numbers = None
         if recipe.train.number_loss:  # the waypoints only: the CoT's numbers are labels (grpo_core/numbers.py)
             numbers = NumberTokens.from_vocab(lambda i: tok.decode([i]), tok.vocab_size, tok.token_id(TRAJ_OPEN))
