@@ -467,3 +467,23 @@ def test_tiles_in_the_vision_stage_are_a_one_line_error(world, tmp_path):
     one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
                        f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
                        "model.max_tiles=99"), "model.max_tiles", "99")
+
+
+def test_a_qa_turn_past_max_seq_len_is_split_into_turns_that_fit(world):
+    from drive_r1.recipes.common import ImageStore
+    from drive_r1.recipes.sft import qa_examples
+    from vlm import load_pretrained
+
+    model, tok = load_pretrained(world / "init" / "model")
+    s = read_samples(world / "train.jsonl")[0]
+    store, per_tile = ImageStore.for_model(model), model.cfg.image_tokens_per_image
+    (whole,) = qa_examples(s, tok, store, per_tile, {}, 10_000)
+    full = len(whole[0].input_ids) + len(whole[1])
+    assert qa_examples(s, tok, store, per_tile, {}, full)[0][1] == whole[1]  # fits exactly: one turn
+    parts = qa_examples(s, tok, store, per_tile, {}, full - 1)
+    assert len(parts) >= 2 and all(len(p.input_ids) + len(ids) <= full - 1 for p, ids in parts)
+    assert [qa for p, _ in parts for qa in p.sample.qa] == s.qa  # every question once, in order
+    n_img = whole[0].input_ids.count(model.cfg.img_context_token_id)
+    assert all(p.input_ids.count(model.cfg.img_context_token_id) == n_img for p, _ in parts)  # each sees the images
+    singles = qa_examples(s, tok, store, per_tile, {}, 1)  # nothing fits: down to one question a turn
+    assert [len(p.sample.qa) for p, _ in singles] == [1] * len(s.qa)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import random
 import sys
 from bisect import bisect_left
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from data.schema import read_samples
 from data.text import WAYPOINT_DECIMALS, format_target
@@ -70,9 +70,10 @@ class SFTRecipe:
     # blocked-lane question of val; with it, it says them, and says the rare answer of other questions too often
     # (docs/EXPERIMENTS.md, "Rare facts in stage-1"). Off in every preset.
     qa_balance: float = 0.0  # stage qa: answer-token loss weight (its count)^-qa_balance per question; 0 = off
-    # Longest example, prompt (image tokens included) and answer, in tokens, as InternVL's --max_seq_length: a
-    # longer answer loses its tail, and an example whose prompt alone reaches it is left out; how many of each is
-    # said on stderr. 0 = the model's context (max_position_embeddings).
+    # Longest example, prompt (image tokens included) and answer, in tokens, as InternVL's --max_seq_length.
+    # Stage 1: a sample whose questions pass it in one turn is split into shorter turns (each with the images).
+    # Then a longer answer loses its tail, and an example whose prompt alone reaches it is left out; how many of
+    # each is said on stderr. 0 = the model's context (max_position_embeddings).
     max_seq_len: int = 0  # tokens per example, prompt + answer; 0 = the model's context
     model: ModelSection = field(default_factory=ModelSection)  # what to start from
     data: DataSection = field(default_factory=DataSection)  # what to train on
@@ -121,20 +122,36 @@ def cap_examples(examples: list[tuple], max_len: int) -> tuple[list[tuple], int,
     return kept, cut, dropped
 
 
-def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple]:
-    """(prompt, completion ids) per example, and the ids' loss weights as a third item under `qa_balance`."""
+def qa_examples(s, tok, images: ImageStore, per_tile: int, pair_weight: dict, max_len: int) -> list[tuple]:
+    """Stage-1 examples of sample `s`: all its questions in one turn, or, where that turn would pass `max_len`
+    tokens, its questions halved (in order) until each part fits or is one question. Every part shows the images."""
+    prompt = DrivePrompt(encode_prompt(tok, qa_messages(s), images.image_tokens(s, per_tile)), None, s,
+                         images if s.images else None)
+    example = (prompt, *qa_target(tok, s, pair_weight)) if pair_weight else \
+        (prompt, completion_ids(tok, qa_answer_text(s)))
+    if len(prompt.input_ids) + len(example[1]) <= max_len or len(s.qa) < 2:
+        return [example]
+    half = len(s.qa) // 2
+    return [e for part in (s.qa[:half], s.qa[half:])
+            for e in qa_examples(replace(s, qa=part), tok, images, per_tile, pair_weight, max_len)]
+
+
+def build_examples(recipe: SFTRecipe, samples, tok, model, say: bool = False) -> list[tuple]:
+    """(prompt, completion ids) per example, and the ids' loss weights as a third item under `qa_balance`. A
+    stage-1 sample whose questions pass `max_seq_len` in one turn becomes several examples (`qa_examples`),
+    said on stderr when `say`."""
     images = ImageStore.for_model(model)
     n_img = model.cfg.image_tokens_per_image
+    max_len = recipe.max_seq_len or model.cfg.lm.max_position_embeddings
     examples = []
     pair_weight = answer_weights(samples, recipe.qa_balance) if recipe.stage == "qa" and recipe.qa_balance else {}
+    split = 0
     for s in samples:
         if recipe.stage == "qa":
             if s.qa:
-                prompt = DrivePrompt(encode_prompt(tok, qa_messages(s), images.image_tokens(s, n_img)), None, s, images if s.images else None)
-                if pair_weight:
-                    examples.append((prompt, *qa_target(tok, s, pair_weight)))
-                else:
-                    examples.append((prompt, completion_ids(tok, qa_answer_text(s))))
+                parts = qa_examples(s, tok, images, n_img, pair_weight, max_len)
+                split += len(parts) > 1
+                examples += parts
             continue
         mode = recipe.target
         if mode == "mix":
@@ -149,6 +166,10 @@ def build_examples(recipe: SFTRecipe, samples, tok, model) -> list[tuple]:
         examples.append((prompt, completion_ids(tok, format_target(s, mode, model.cfg.waypoint_decimals))))
     if not examples:
         raise ConfigError(f"{recipe.data.train}: no training examples for stage {recipe.stage!r}")
+    if say and split:
+        print(f"{recipe.data.train}: the questions of {split} samples pass max_seq_len {max_len} in one turn; they "
+              f"are split into shorter turns ({len(examples)} examples of {sum(bool(s.qa) for s in samples)} samples)",
+              file=sys.stderr)
     return examples
 
 
@@ -193,7 +214,8 @@ def run(recipe: SFTRecipe) -> list[dict]:
         images = ImageStore.for_model(model)
         history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance)
     else:
-        examples = fit_length(recipe, build_examples(recipe, samples, tok, model), model, env.is_main)
+        examples = fit_length(recipe, build_examples(recipe, samples, tok, model, env.is_main), model,
+                              env.is_main)
         numbers = None
         if recipe.train.number_loss:  # the waypoints only: the CoT's numbers are labels (grpo_core/numbers.py)
             numbers = NumberTokens.from_vocab(lambda i: tok.decode([i]), tok.vocab_size, tok.token_id(TRAJ_OPEN))
