@@ -45,6 +45,21 @@ def test_greedy_cli_prints_hf_generate_text(hf_dir):
     assert res.stdout == tok.decode(ref) + "\n"
 
 
+def _greedy(model: VLM, ids: list[int], pix: torch.Tensor) -> list[int]:
+    """12 greedy tokens from the model itself, the end-of-turn token dropped: the reference for the CLI."""
+    out = model.generate(model.prepare([VLMPrompt(ids, pix)]), 1,
+                         SamplingParams(max_new_tokens=12, greedy=True, stop_token_ids=model.cfg.stop_token_ids))
+    comp = out.ids[0, : out.lengths[0]].tolist()
+    return comp[:-1] if out.finished[0] else comp
+
+
+def _assert_cli_writes(text: str, tmp_path, prompt: str) -> None:
+    res = _run("--model", str(tmp_path / "ckpt"), "--prompt", prompt, "--image", str(tmp_path / "cam.png"),
+               "--greedy", "--max-new-tokens", "12")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == text + "\n"
+
+
 def test_vlm_checkpoint_with_image_round_trips(tmp_path):
     tok = tiny_tokenizer()
     cfg = preset("micro", vocab_size=tok.vocab_size)
@@ -63,14 +78,8 @@ def test_vlm_checkpoint_with_image_round_trips(tmp_path):
     prompt = "CAM_FRONT: <image>\nMission Goal: LEFT"
     ids = encode_prompt(tok, [{"role": "user", "content": prompt}], cfg.image_tokens_per_image)
     pix = load_image(tmp_path / "cam.png", cfg.vision.image_size)[None]
-    out = model.generate(model.prepare([VLMPrompt(ids, pix)]), 1,
-                         SamplingParams(max_new_tokens=12, greedy=True, stop_token_ids=cfg.stop_token_ids))
-    comp = out.ids[0, : out.lengths[0]].tolist()
-    comp = comp[:-1] if out.finished[0] else comp
-    res = _run("--model", str(tmp_path / "ckpt"), "--prompt", prompt, "--image", str(tmp_path / "cam.png"),
-               "--greedy", "--max-new-tokens", "12")
-    assert res.returncode == 0, res.stderr
-    assert res.stdout == tok.decode(comp) + "\n"
+    comp = _greedy(model, ids, pix)
+    _assert_cli_writes(tok.decode(comp), tmp_path, prompt)
 
 
 def test_a_tiled_checkpoint_generates_from_its_tiles(tmp_path):
@@ -91,18 +100,10 @@ def test_a_tiled_checkpoint_generates_from_its_tiles(tmp_path):
     assert len(tiles) == 3
     ids = encode_prompt(tok, [{"role": "user", "content": prompt}], [3 * cfg.image_tokens_per_image])
     pix = torch.stack([to_tensor(t, 56) for t in tiles])
-    out = model.generate(model.prepare([VLMPrompt(ids, pix)]), 1,
-                         SamplingParams(max_new_tokens=12, greedy=True, stop_token_ids=cfg.stop_token_ids))
-    comp = out.ids[0, : out.lengths[0]].tolist()
-    comp = comp[:-1] if out.finished[0] else comp
-    res = _run("--model", str(tmp_path / "ckpt"), "--prompt", prompt, "--image", str(tmp_path / "cam.png"),
-               "--greedy", "--max-new-tokens", "12")
-    assert res.returncode == 0, res.stderr
-    assert res.stdout == tok.decode(comp) + "\n"
-    one = model.generate(model.prepare([VLMPrompt(encode_prompt(tok, [{"role": "user", "content": prompt}],
-                                                                cfg.image_tokens_per_image), pix[2:])]), 1,
-                         SamplingParams(max_new_tokens=12, greedy=True, stop_token_ids=cfg.stop_token_ids))
-    assert one.ids[0, : one.lengths[0]].tolist() != out.ids[0, : out.lengths[0]].tolist()  # the tiles matter
+    comp = _greedy(model, ids, pix)
+    _assert_cli_writes(tok.decode(comp), tmp_path, prompt)
+    thumb_only = encode_prompt(tok, [{"role": "user", "content": prompt}], cfg.image_tokens_per_image)
+    assert _greedy(model, thumb_only, pix[2:]) != comp  # the tiles matter
 
 
 def test_bad_input_gives_one_line_and_exit_2(hf_dir, tmp_path, capsys):

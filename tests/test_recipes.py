@@ -56,10 +56,7 @@ def test_wrong_typed_value(world):
 
 
 def test_vision_stage_with_a_frozen_vit_is_a_one_line_error(world, tmp_path):
-    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
-                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
-                       "model.freeze_vision=true"), "freeze_vision")
-    assert not (tmp_path / "v").exists()
+    stage0_error(world, tmp_path, "model.freeze_vision=true", "freeze_vision")
 
 
 def test_the_planner_text_format_travels_with_the_checkpoint(world, tmp_path):
@@ -105,14 +102,17 @@ def test_the_planner_text_format_travels_with_the_checkpoint(world, tmp_path):
     assert old.waypoint_decimals == 2 and not old.cv_plan_prompt
 
 
-def test_bad_waypoint_decimals_is_a_one_line_error(world, tmp_path):
+def stage0_error(world, tmp_path, setting, *needles):
+    """`train sft` of the micro stage-0 preset with one --set fails in one line naming `needles`, writing nothing."""
     one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
-                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
-                       "model.waypoint_decimals=7"), "model.waypoint_decimals", "7")
-    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
-                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
-                       "model.cv_plan=maybe"), "model.cv_plan", "maybe")
+                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set", setting),
+                   *needles)
     assert not (tmp_path / "v").exists()
+
+
+def test_bad_waypoint_decimals_is_a_one_line_error(world, tmp_path):
+    stage0_error(world, tmp_path, "model.waypoint_decimals=7", "model.waypoint_decimals", "7")
+    stage0_error(world, tmp_path, "model.cv_plan=maybe", "model.cv_plan", "maybe")
 
 
 def test_missing_model_directory(world, tmp_path):
@@ -461,12 +461,8 @@ def test_max_seq_len_in_a_run_says_what_it_cut_and_refuses_a_length_no_prompt_fi
 
 
 def test_tiles_in_the_vision_stage_are_a_one_line_error(world, tmp_path):
-    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
-                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
-                       "model.max_tiles=4"), "model.max_tiles", "stage 'vision'")
-    one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",
-                       f"data.train={world / 'train.jsonl'}", "--set", f"out={tmp_path / 'v'}", "--set",
-                       "model.max_tiles=99"), "model.max_tiles", "99")
+    stage0_error(world, tmp_path, "model.max_tiles=4", "model.max_tiles", "stage 'vision'")
+    stage0_error(world, tmp_path, "model.max_tiles=99", "model.max_tiles", "99")
 
 
 def test_a_qa_turn_past_max_seq_len_is_split_into_turns_that_fit(world):

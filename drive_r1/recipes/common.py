@@ -86,7 +86,10 @@ class DrivePrompt(VLMPrompt):
         return self.store.pixels(self.sample, self.image_mode)
 
     def prefetch(self) -> None:
-        if self.pixel_values is None and self.store is not None and self.sample is not None and self.image_mode == "real":
+        """Start reading this prompt's images in the background (real images only: blank and dropped ones read
+        no file)."""
+        if self.pixel_values is None and self.store is not None and self.sample is not None \
+                and self.image_mode == "real":
             self.store.prefetch(self.sample)
 
 
