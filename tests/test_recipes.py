@@ -483,3 +483,23 @@ def test_a_qa_turn_past_max_seq_len_is_split_into_turns_that_fit(world):
     assert all(p.input_ids.count(model.cfg.img_context_token_id) == n_img for p, _ in parts)  # each sees the images
     singles = qa_examples(s, tok, store, per_tile, {}, 1)  # nothing fits: down to one question a turn
     assert [len(p.sample.qa) for p, _ in singles] == [1] * len(s.qa)
+
+
+def test_grpo_leaves_out_prompts_with_no_room_for_the_new_tokens(world, tmp_path, capsys):
+    from types import SimpleNamespace
+
+    from drive_r1.recipes.grpo import GRPORecipe, fit_context
+
+    recipe = GRPORecipe()
+    recipe.train.max_new_tokens, recipe.data.train = 20, "t.jsonl"
+    model = SimpleNamespace(cfg=SimpleNamespace(lm=SimpleNamespace(max_position_embeddings=100), jump_position=-1))
+    prompts = [SimpleNamespace(input_ids=[1] * n, sample=SimpleNamespace(id=f"s{n}")) for n in (50, 80, 81, 90)]
+    assert fit_context(recipe, prompts, model) == prompts[:2]  # 80 + 20 fills the context exactly
+    assert "2 prompts left out" in capsys.readouterr().err
+    model.cfg.jump_position = 5  # the trajectory's tokens sit 5 positions further on
+    assert fit_context(recipe, prompts, model, say=False) == prompts[:1] and not capsys.readouterr().err
+    one_line_error(cli("train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
+                       "--set", f"model.init={world / 'init' / 'model'}", "--set",
+                       f"data.train={world / 'train.jsonl'}", "--set", "train.max_new_tokens=1000"),
+                   "'train.max_new_tokens'", "context of 1024")
+    assert not (tmp_path / "g").exists()

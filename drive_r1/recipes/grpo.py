@@ -11,6 +11,7 @@ Writes OUT/model, OUT/config.toml and OUT/train/metrics.jsonl (and OUT/train/eva
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -193,6 +194,24 @@ def sampled_reward_fn(tok: Tokenizer, samples: Sequence, recipe: GRPORecipe, env
     return sampled
 
 
+def fit_context(recipe: GRPORecipe, prompts: list[DrivePrompt], model, say: bool = True) -> list[DrivePrompt]:
+    """The prompts that leave room in the model's context for `train.max_new_tokens` (after the trajectory's
+    position jump, if the model has one); how many were left out is said on stderr (`say`: rank 0 only), and a
+    run with none left is a one-line error naming the key, before any step."""
+    ctx, new = model.cfg.lm.max_position_embeddings, recipe.train.max_new_tokens
+    room = ctx - new - max(model.cfg.jump_position, 0)
+    fit = [p for p in prompts if len(p.input_ids) <= room]
+    if not fit:
+        raise ConfigError(f"config key 'train.max_new_tokens': {new} new tokens after any prompt of "
+                          f"{recipe.data.train} pass the model's context of {ctx} tokens; lower it")
+    if say and len(fit) < len(prompts):
+        first = next(p for p in prompts if len(p.input_ids) > room)
+        print(f"{recipe.data.train}: {len(prompts) - len(fit)} prompts left out, whose {new} new tokens "
+              f"(train.max_new_tokens) would pass the model's context of {ctx} tokens (first: sample "
+              f"{first.sample.id})", file=sys.stderr)
+    return fit
+
+
 def run(recipe: GRPORecipe) -> list[dict]:
     require(recipe.out, "out")
     if not recipe.model.init:
@@ -207,7 +226,8 @@ def run(recipe: GRPORecipe) -> list[dict]:
     if not recipe.train.stop_token_ids:
         recipe.train.stop_token_ids = stop_token_ids(tok)
     images = ImageStore.for_model(model)
-    prompts = [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples]
+    prompts = fit_context(recipe, [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples], model,
+                          env.is_main)
     given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
     recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
