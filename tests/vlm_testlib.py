@@ -80,7 +80,7 @@ def internvl_dir(path: Path, llm_config: dict, template: str, seed: int = 0):
     (Path(path) / "config.json").write_text(json.dumps({
         "architectures": ["InternVLChatModel"], "downsample_ratio": 0.5, "ps_version": "v2", "select_layer": -1,
         "template": template, "dynamic_image_size": True, "min_dynamic_patch": 1, "max_dynamic_patch": 12,
-        "use_thumbnail": True,  # the released InternVL2 configs' tiling
+        "use_thumbnail": True,  # the tiling keys of the released InternVL configs read here
         "vision_config": {"architectures": ["InternVisionModel"], "image_size": vit.image_size, "patch_size": 14,
                           "hidden_size": vit.hidden_size, "num_hidden_layers": vit.num_hidden_layers,
                           "num_attention_heads": vit.num_attention_heads, "intermediate_size": vit.intermediate_size,

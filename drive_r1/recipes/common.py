@@ -59,7 +59,7 @@ class ModelSection:
     trajectory_position: int = -2  # -2 = init's (fresh: -1); -1 = natural; k >= 0 = the prompt's length + k
     # InternVL's dynamic tiling: the ViT tiles a prompt's images share (each image max(1, max_tiles // n_images),
     # plus a thumbnail; VLMConfig.max_tiles), saved with the model; 0 = init's (fresh: 1, one tile an image; a
-    # released InternVL2 directory: its config.json's max_dynamic_patch, 12, when dynamic_image_size)
+    # released InternVL directory: its config.json's max_dynamic_patch when dynamic_image_size, else 1)
     max_tiles: int = 0
 
 
