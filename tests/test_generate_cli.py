@@ -53,9 +53,9 @@ def _greedy(model: VLM, ids: list[int], pix: torch.Tensor) -> list[int]:
     return comp[:-1] if out.finished[0] else comp
 
 
-def _assert_cli_writes(text: str, tmp_path, prompt: str) -> None:
+def _assert_cli_writes(text: str, tmp_path, prompt: str, *extra: str) -> None:
     res = _run("--model", str(tmp_path / "ckpt"), "--prompt", prompt, "--image", str(tmp_path / "cam.png"),
-               "--greedy", "--max-new-tokens", "12")
+               "--greedy", "--max-new-tokens", "12", *extra)
     assert res.returncode == 0, res.stderr
     assert res.stdout == text + "\n"
 
@@ -104,6 +104,9 @@ def test_a_tiled_checkpoint_generates_from_its_tiles(tmp_path):
     _assert_cli_writes(tok.decode(comp), tmp_path, prompt)
     thumb_only = encode_prompt(tok, [{"role": "user", "content": prompt}], cfg.image_tokens_per_image)
     assert _greedy(model, thumb_only, pix[2:]) != comp  # the tiles matter
+    # --max-tiles 1 overrides the model's rule: one tile, the image resized (InternVL chat's max_num per image)
+    one = torch.stack([to_tensor(Image.open(tmp_path / "cam.png").convert("RGB"), 56)])
+    _assert_cli_writes(tok.decode(_greedy(model, thumb_only, one)), tmp_path, prompt, "--max-tiles", "1")
 
 
 def test_bad_input_gives_one_line_and_exit_2(hf_dir, tmp_path, capsys):

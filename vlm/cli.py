@@ -19,6 +19,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prompt", required=True, help="user message; each <image> marks where an --image goes")
     p.add_argument("--system", default=None, help="optional system message")
     p.add_argument("--image", action="append", default=[], help="RGB image file (repeatable, in placeholder order)")
+    p.add_argument("--max-tiles", type=int, default=0,
+                   help="ViT tiles each --image may use (InternVL's chat max_num, e.g. 12); 0 = the model's own "
+                        "rule: its max_tiles shared by the prompt's images, as in training")
     p.add_argument("--max-new-tokens", type=int, default=128)
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--greedy", action="store_true", help="argmax decoding")
@@ -34,6 +37,8 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     if args.max_new_tokens < 1:
         raise ValueError(f"--max-new-tokens must be >= 1 (got {args.max_new_tokens})")
+    if args.max_tiles < 0:
+        raise ValueError(f"--max-tiles must be 0 (the model's rule) or a tile count, got {args.max_tiles}")
     if not 0.0 < args.top_p <= 1.0:
         raise ValueError(f"--top-p must be in (0, 1] (got {args.top_p})")
     model, tok = load_pretrained(args.model)
@@ -50,7 +55,7 @@ def main(argv: list[str]) -> int:
         raise ValueError(f"{args.model}: text-only model, cannot take --image")
     pixels, image_tokens = None, []
     if args.image:  # each image as the model's ViT tiles (one unless its config sets max_tiles)
-        budget = cfg.tiles_per_image(len(args.image))
+        budget = args.max_tiles or cfg.tiles_per_image(len(args.image))
         tiles = [load_tiles(f, cfg.vision.image_size, budget, cfg.use_thumbnail) for f in args.image]
         pixels = normalise(torch.cat(tiles))
         image_tokens = [cfg.image_tokens_per_image * len(t) for t in tiles]
