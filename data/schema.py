@@ -223,7 +223,22 @@ def iter_samples(path: str | os.PathLike, check_images: bool = False) -> Iterato
             for i, p in enumerate(s.image_paths()):
                 if not p.is_file():
                     raise _fail(where, f"images[{i}].path", f"image file {p} does not exist")
+                problem = _unreadable(p)
+                if problem:
+                    raise _fail(where, f"images[{i}].path", f"image file {p} cannot be read ({problem})")
         yield s
+
+
+def _unreadable(path: Path) -> str:
+    """Why Pillow cannot open `path` as an image ("" if it can). Only the header is read, so a file cut short in
+    its pixels is found when they are decoded, not here."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path):
+            return ""
+    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+        return str(e).replace(str(path), "").strip(" '") or type(e).__name__
 
 
 def read_samples(path: str | os.PathLike, check_images: bool = False) -> list[PlanningSample]:

@@ -41,6 +41,17 @@ def ego_b(k: int) -> tuple[list[float], float]:
     return [50.0, 20.0 - S_B[k], 0.0], -math.pi / 2 + (0.1 if k >= 4 else 0.0)
 
 
+def tiny_jpeg() -> bytes:
+    """A 16x9 JPEG (nuScenes' cameras are 16:9): the fixture's camera files are images, as the readers check."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (16, 9), (90, 120, 160)).save(buf, format="JPEG")
+    return buf.getvalue()
+
+
 def build(root: Path) -> Path:
     """Write the dataset under root (the dataroot) and return root."""
     t: dict[str, list[dict]] = {n: [] for n in ("scene", "log", "sample", "sample_data", "ego_pose",
@@ -78,7 +89,7 @@ def build(root: Path) -> Path:
                                          "fileformat": ext, "is_key_frame": True, "height": 0, "width": 0,
                                          "filename": fname, "prev": "", "next": ""})
                 (root / fname).parent.mkdir(parents=True, exist_ok=True)
-                (root / fname).write_bytes(b"\0")
+                (root / fname).write_bytes(b"\0" if ch == "LIDAR_TOP" else tiny_jpeg())
             if lidar:  # a sweep between keyframes: never a keyframe pose
                 pose(f"ep-{tok}-sweep", [0.0, 0.0, 0.0], 0.0, ts + 50_000)
                 t["sample_data"].append({"token": f"sd-{tok}-sweep", "sample_token": tok, "ego_pose_token":

@@ -49,7 +49,7 @@ def released_4b(path: Path, samples) -> Path:
 
 def test_nuscenes_and_drivelm_through_stage1_fast_slow_stage2_grpo_and_eval(tmp_path):
     root = build(tmp_path / "nuscenes")
-    for k, jpg in enumerate(sorted((root / "samples" / "CAM_FRONT").glob("*.jpg"))):  # the fixture's are 1 byte
+    for k, jpg in enumerate(sorted((root / "samples" / "CAM_FRONT").glob("*.jpg"))):  # the fixture's are one colour
         Image.new("RGB", (64, 36), (40 * k % 255, 90, 160)).save(jpg)
     drivelm = tmp_path / "v1_1_train_nus.json"
     write_drivelm(drivelm, {f"s-A-{k}": key_frame(k) for k in range(8)})

@@ -12,6 +12,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from data.cot import cot_mode_of, parse_decision, parse_fact_line
 from data.meta_action import derive_meta_action
@@ -198,7 +199,7 @@ def test_drafted_facts_agree_with_the_worlds_generator():
 def test_command_writes_every_sample_with_its_cot_and_paths_that_still_resolve(tmp_path, capsys):
     src_dir = tmp_path / "nusc"
     (src_dir / "img").mkdir(parents=True)
-    (src_dir / "img" / "a.jpg").write_bytes(b"\xff")
+    Image.new("RGB", (16, 9)).save(src_dir / "img" / "a.jpg")
     s1 = sample(straight(10), [car(20.0, 0.0, vx=10.0)], sid="a")
     s1.images = [{"camera": "CAM_FRONT", "path": "img/a.jpg"}]
     s1.qa = [{"domain": "ego decision", "q": "What now?", "a": "Go on."}]

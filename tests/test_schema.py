@@ -116,3 +116,19 @@ def test_synth_cli_rejects_bad_arguments(tmp_path, capsys, argv, needle):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.startswith("drive-r1: error: ") and needle in err and "\n" not in err
     assert not (tmp_path / "o" / "train.jsonl").exists()
+
+
+def test_an_image_that_is_not_one_is_named_with_its_line(tmp_path, records):
+    from PIL import Image
+
+    rec = _good(records)
+    (tmp_path / "images").mkdir(exist_ok=True)
+    Image.new("RGB", (8, 8)).save(tmp_path / "images" / "ok.png")
+    (tmp_path / "images" / "bad.png").write_bytes(b"not a png at all")
+    good = {**rec, "id": "a", "images": [{"camera": "CAM_FRONT", "path": "images/ok.png"}]}
+    bad = {**rec, "id": "b", "images": [{"camera": "CAM_FRONT", "path": "images/ok.png"},
+                                        {"camera": "CAM_BACK", "path": "images/bad.png"}]}
+    p = _write_lines(tmp_path, [json.dumps(good), json.dumps(bad)])
+    msg = _one_line_error(p, check_images=True)
+    assert msg.startswith(f"{p}:2: field 'images[1].path': image file ") and "bad.png cannot be read" in msg, msg
+    assert len(read_samples(p)) == 2  # not opened unless asked
