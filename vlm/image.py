@@ -71,6 +71,12 @@ def tile_grid(width: int, height: int, max_num: int, image_size: int, min_num: i
     return best
 
 
+def tile_budget(max_tiles: int, n_images: int) -> int:
+    """The tiles each of a prompt's `n_images` images may use when they share `max_tiles` (before the thumbnail):
+    InternVL's fine-tune rule, max(1, max_dynamic_patch // num_image)."""
+    return max(1, max_tiles // max(n_images, 1))
+
+
 def tile_count(width: int, height: int, max_num: int, image_size: int, use_thumbnail: bool = True) -> int:
     """How many tiles `dynamic_preprocess` gives an image of this size (each becomes the ViT's input once)."""
     cols, rows = tile_grid(width, height, max_num, image_size)

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from . import sampler
+from .image import tile_budget
 from .intern_vit import InternVisionModel, InternViTConfig
 from .internlm2 import InternLM2Config, InternLM2ForCausalLM
 from .phi3 import Phi3Config, Phi3ForCausalLM
@@ -58,7 +59,7 @@ class VLMConfig:
 
     def tiles_per_image(self, n_images: int) -> int:
         """The tile budget of each of a prompt's `n_images` images (before the thumbnail)."""
-        return max(1, self.max_tiles // max(n_images, 1))
+        return tile_budget(self.max_tiles, n_images)
 
     @property
     def image_tokens_per_image(self) -> int:

@@ -31,7 +31,7 @@ from drive_r1.config import ConfigError, load_config, to_toml
 from grpo_core.policy import Completions
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_pretrained, preset, save_pretrained
 from vlm.grammar import TokenGrammar, trajectory_grammar
-from vlm.image import image_dims, load_tiles, normalise, tile_count
+from vlm.image import image_dims, load_tiles, normalise, tile_budget, tile_count
 from vlm.tokenizer import PAD, TRAJ_CLOSE, TRAJ_OPEN
 
 SYSTEM_PROMPT_QA = "You are a driving assistant. Answer each numbered question about the camera images briefly."
@@ -123,7 +123,7 @@ class ImageStore:
         return cls(image_size_of(model), max_bytes, model.cfg.max_tiles, model.cfg.use_thumbnail)
 
     def _budget(self, sample: PlanningSample) -> int:
-        return max(1, self.max_tiles // max(len(sample.images), 1))
+        return tile_budget(self.max_tiles, len(sample.images))
 
     def tile_counts(self, sample: PlanningSample) -> list[int]:
         """ViT tiles per camera image of `sample`, in its order: 1 each without tiling; else from each file's size

@@ -105,6 +105,11 @@ def qa_target(tok, sample, pair_weight: dict[tuple[str, str], float]) -> tuple[l
     return ids + [tok.end_of_turn_id], weights + [1.0]
 
 
+def seq_limit(recipe: SFTRecipe, model) -> int:
+    """The longest example in tokens: the recipe's max_seq_len, or the model's context."""
+    return recipe.max_seq_len or model.cfg.lm.max_position_embeddings
+
+
 def cap_examples(examples: list[tuple], max_len: int) -> tuple[list[tuple], int, list[str]]:
     """Examples (prompt, ids[, weights]) fitted to `max_len` tokens of prompt + answer: a longer answer is cut at
     the end (its weights with it); an example whose prompt leaves no answer token is left out. Returns (the kept
@@ -142,7 +147,7 @@ def build_examples(recipe: SFTRecipe, samples, tok, model, say: bool = False) ->
     said on stderr when `say`."""
     images = ImageStore.for_model(model)
     n_img = model.cfg.image_tokens_per_image
-    max_len = recipe.max_seq_len or model.cfg.lm.max_position_embeddings
+    max_len = seq_limit(recipe, model)
     examples = []
     pair_weight = answer_weights(samples, recipe.qa_balance) if recipe.stage == "qa" and recipe.qa_balance else {}
     split = 0
@@ -176,7 +181,7 @@ def build_examples(recipe: SFTRecipe, samples, tok, model, say: bool = False) ->
 def fit_length(recipe: SFTRecipe, examples: list[tuple], model, say: bool = True) -> list[tuple]:
     """`cap_examples` at the recipe's max_seq_len (or the model's context), said on stderr when it changed any
     (`say`: rank 0 only under torchrun)."""
-    max_len = recipe.max_seq_len or model.cfg.lm.max_position_embeddings
+    max_len = seq_limit(recipe, model)
     examples, cut, dropped = cap_examples(examples, max_len)
     if not examples:
         raise ConfigError(f"config key 'max_seq_len': every prompt of {recipe.data.train} has {max_len} tokens or "
