@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from vlm import VLM, VLMPrompt, preset
-from vlm.sampler import SamplingParams, position_jumps
+from vlm.sampler import SamplingParams, left_padded_positions, position_jumps
 
 
 def test_position_jumps_by_hand():
@@ -95,3 +95,46 @@ def test_a_jump_past_the_context_is_refused():
     model.cfg.jump_token_id, model.cfg.jump_position = 5, 1000  # micro: 1024 positions
     with pytest.raises(ValueError, match="jump position 1000 .model.trajectory_position. \\+ max_new_tokens 30"):
         model.generate(model.prepare([VLMPrompt([1, 2, 3])]), 1, SamplingParams(max_new_tokens=30, greedy=True))
+
+
+@pytest.mark.parametrize("k", [0, 7])
+def test_a_full_sequence_forward_takes_the_jumped_positions_given_the_prompt_lengths(k):
+    """`VLM.forward` on padded whole sequences (left padding, then right padding) puts each row's first jump token
+    after its prompt where the sampler does: its log-probs equal `completion_hidden`'s, row by row. A jump-token
+    id inside the prompt does not move anything, nor does a completion without one."""
+    model = _model(2)
+    jump = 11
+    model.cfg.jump_token_id, model.cfg.jump_position = jump, k
+    rows = [  # (prompt, completion)
+        ([3, 17, jump, 8, 99], [5, 6, jump, 40, 41, 42]),  # the prompt's own jump id stays put
+        ([4, 9], [jump, 30, 31]),  # opens with it (a no-CoT answer)
+        ([7, 8, 9, 10, 12, 13], [50, 51]),  # none
+    ]
+    width = max(len(p) for p, _ in rows) + max(len(c) for _, c in rows) + 1
+    ids = torch.zeros((len(rows), width), dtype=torch.long)
+    valid = torch.zeros_like(ids, dtype=torch.bool)
+    lead = [2, 0, 1]  # left pads per row; the rest of the row after the sequence is right padding
+    for i, (p, c) in enumerate(rows):
+        seq = p + c
+        ids[i, lead[i] : lead[i] + len(seq)] = torch.tensor(seq)
+        valid[i, lead[i] : lead[i] + len(seq)] = True
+    with torch.no_grad():
+        logp = model(ids, valid.long(), prompt_lengths=torch.tensor([len(p) for p, _ in rows])).log_softmax(-1)
+        for i, (p, c) in enumerate(rows):
+            at = lead[i] + len(p) - 1  # the logits that predict completion token 0
+            full = logp[i, at : at + len(c)].gather(1, torch.tensor(c)[:, None])[:, 0]
+            ctx = model.prepare([VLMPrompt(p)])
+            cid = torch.tensor([c])
+            hidden = model.completion_hidden(ctx, torch.tensor([0]), cid, torch.ones_like(cid, dtype=torch.bool))
+            ref = model.language_model.lm_head(hidden[0]).log_softmax(-1).gather(1, cid[0][:, None])[:, 0]
+            assert torch.allclose(full, ref, atol=1e-5), (i, (full - ref).abs().max())
+        h, _ = model.language_model.model(model.embed(ids, valid, None), left_padded_positions(valid), valid)
+        natural = model.language_model.lm_head(h).log_softmax(-1)
+    assert (natural[0] - logp[0])[valid[0]].abs().max() > 1e-3  # row 0's jump moves its tail
+
+
+def test_a_full_sequence_forward_of_a_jump_model_needs_the_prompt_lengths():
+    model = _model()
+    model.cfg.jump_token_id, model.cfg.jump_position = 5, 0
+    with pytest.raises(ValueError, match="trajectory_position = 0.*needs prompt_lengths"):
+        model(torch.tensor([[1, 2, 5, 3]]))

@@ -264,17 +264,44 @@ class VLM(nn.Module):
         return splice_image_embeds(embeds, image_mask, feats)
 
     def forward(
-        self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None, pixel_values: torch.Tensor | None = None
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        pixel_values: torch.Tensor | None = None,
+        prompt_lengths: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Plain full-sequence forward -> logits [B, T, V]. Padding on either side; attention_mask [B, T] 1 = real."""
-        return self.language_model.lm_head(self.hidden_states(input_ids, attention_mask, pixel_values))
+        """Plain full-sequence forward -> logits [B, T, V]. Padding on either side; attention_mask [B, T] 1 = real.
+        For a model whose completions jump positions (`position_jump`), prompt_lengths [B] (each row's real prompt
+        tokens; the completion follows them) is required: the first jump token after the prompt and every token
+        after it then sit where `completion_hidden` and the sampler put them."""
+        return self.language_model.lm_head(self.hidden_states(input_ids, attention_mask, pixel_values, prompt_lengths))
 
-    def hidden_states(self, input_ids, attention_mask=None, pixel_values=None) -> torch.Tensor:
+    def hidden_states(self, input_ids, attention_mask=None, pixel_values=None, prompt_lengths=None) -> torch.Tensor:
         valid = torch.ones_like(input_ids, dtype=torch.bool) if attention_mask is None else attention_mask.bool()
         feats = None if pixel_values is None else self.vit_features(pixel_values)
         embeds = self.embed(input_ids, valid, feats)
-        hidden, _ = self.language_model.model(embeds, sampler.left_padded_positions(valid), valid)
+        hidden, _ = self.language_model.model(embeds, self.sequence_positions(input_ids, valid, prompt_lengths), valid)
         return hidden
+
+    def sequence_positions(
+        self, input_ids: torch.Tensor, valid: torch.Tensor, prompt_lengths: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """RoPE positions [B, T] of whole sequences (prompt then completion, padded on either side): natural, or
+        for a model with a position jump, its first jump token after the prompt_lengths [B] at prompt length + k
+        and the tokens after it following on."""
+        pos = sampler.left_padded_positions(valid)  # [B, T]
+        if self.position_jump is None:
+            return pos
+        if prompt_lengths is None:
+            raise ValueError("this model's completions jump positions (model.trajectory_position = "
+                             f"{self.cfg.jump_position}): a full-sequence forward needs prompt_lengths")
+        token, k = self.position_jump
+        plen = torch.as_tensor(prompt_lengths, dtype=torch.long, device=pos.device)[:, None]  # [B, 1]
+        hit = (input_ids == token) & valid & (pos >= plen)  # [B, T] jump tokens in the completion
+        col = torch.arange(pos.shape[1], device=pos.device)[None]
+        first = torch.where(hit.any(1), hit.long().argmax(1), pos.shape[1])[:, None]  # [B, 1] column, T if none
+        first_pos = pos.gather(1, first.clamp(max=pos.shape[1] - 1))  # [B, 1] its natural position
+        return torch.where(col >= first, pos + plen + k - first_pos, pos)
 
     # ---- Policy protocol -------------------------------------------------------------------------------------
     def prefetch(self, prompts: Sequence[VLMPrompt]) -> None:
