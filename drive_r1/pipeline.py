@@ -241,6 +241,19 @@ class Pipeline:
 STEPS = ("data", "train-sft", "train-grpo", "eval", "demo")
 
 
+def fp32_demo_note(step: str, preset: str) -> str | None:
+    """The line `demo` prints first when the default preset will run in fp32: no CUDA device (which the steps'
+    `device = "auto"` would pick) and a CPU without native bf16 (`bf16_native`). None otherwise."""
+    import torch
+
+    from grpo_core.train_common import bf16_native
+
+    if step != "demo" or preset != "tiny-vision" or torch.cuda.is_available() or bf16_native("cpu"):
+        return None
+    return ("pipeline: this CPU has no native bf16 (AMX-BF16 or AVX512-BF16), so every step runs in fp32: on 2 cores "
+            "the demo took 37-45 min, against 17 on a CPU with AMX (README, 'A CPU without bf16')")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m drive_r1.pipeline", description=__doc__.split("\n\n")[0])
     ap.add_argument("step", choices=STEPS)
@@ -268,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     from data.schema import atomic_write_text
 
     atomic_write_text(runs / "pipeline.toml", to_toml(p.cfg))
+    note = fp32_demo_note(args.step, args.preset)
+    if note:
+        print(note, flush=True)
     t0 = time.perf_counter()
     if args.step in ("data", "demo"):
         p.data()

@@ -138,3 +138,21 @@ def test_fsdp_shards_every_training_step_but_stage0(tmp_path):
     assert "train.fsdp=true" in args["stage1"] and "train.fsdp=true" in args["grpo"]
     with pytest.raises(SystemExit, match="fsdp = true shards over ranks: run with NPROC=2 or more"):
         Pipeline("micro", tmp_path, 1, ["fsdp=true"])
+
+
+def test_the_demo_says_first_when_it_will_run_in_fp32(monkeypatch):
+    """`make demo` on a CPU without native bf16 says up front that it runs in fp32 and how long that took; with
+    native bf16, another preset or another step it says nothing."""
+    import torch
+
+    import grpo_core.train_common as tc
+    from drive_r1.pipeline import fp32_demo_note
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(tc, "bf16_native", lambda device_type: False)
+    note = fp32_demo_note("demo", "tiny-vision")
+    assert note is not None and "fp32" in note and "37-45 min" in note and "\n" not in note
+    assert fp32_demo_note("eval", "tiny-vision") is None
+    assert fp32_demo_note("demo", "micro") is None
+    monkeypatch.setattr(tc, "bf16_native", lambda device_type: device_type == "cpu")
+    assert fp32_demo_note("demo", "tiny-vision") is None
