@@ -137,12 +137,16 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: list[st
     table: dict = {}
     if path is not None:
         path = Path(path)
+        if path.is_dir():
+            raise ConfigError(f"{path}: is a directory, not a config file")
         if not path.is_file():
             raise ConfigError(f"{path}: no such config file")
         try:
             table = tomllib.loads(path.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: not valid TOML ({e})") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not UTF-8 text, so not a TOML config") from None
     for item in overrides:
         keys, value = _parse_override(item)
         node = table

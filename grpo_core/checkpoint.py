@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, load_model, save_file, save_model
 
 from grpo_core.dist import DistEnv, barrier
@@ -44,12 +45,20 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def _umask() -> int:
+    mask = os.umask(0)  # reading it means setting it: set it back at once
+    os.umask(mask)
+    return mask
+
+
 def _read_json(path: Path) -> Any:
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             return json.load(f)
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}:{e.lineno}: invalid JSON: {e.msg}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not UTF-8 text") from None
 
 
 def _fsync_dir(path: Path) -> None:
@@ -218,7 +227,9 @@ def save_checkpoint(
             **state,
         }
         _write_json(tmp / "state.json", doc)  # written last: its presence marks the directory complete
+        mode = 0o666 & ~_umask()
         for f in tmp.iterdir():
+            os.chmod(f, mode)  # safetensors writes its files private; a plain open would not have
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
         _fsync_dir(tmp)
@@ -261,14 +272,44 @@ def load_checkpoint(
             raise ValueError(f"{f}: missing" + ("; the run has a reference model (beta > 0) but the checkpoint not"
                                                   if name == "ref_model" else ""))
         if suffix:
-            _load_local_weights(m, load_file(str(f)), f)
+            _load_local_weights(m, _load_tensors(f, path), f)
         else:
-            load_model(m, str(f), strict=True, device=str(device))
+            try:
+                load_model(m, str(f), strict=True, device=str(device))
+            except SafetensorError as e:
+                raise _unreadable(f, path, e) from None
+            except RuntimeError as e:  # missing / unexpected keys, or a tensor of another shape
+                raise ValueError(f"{f}: does not fit this run's model ({_first_problem(e)}); it was written by "
+                                 "another model: use another train.out_dir, or set train.resume = false") from None
     opt_file = path / f"optimizer{suffix}.safetensors"
-    optimizer.load_state_dict(_optimizer_join(load_file(str(opt_file)), doc["optimizer"], optimizer))
+    try:
+        optimizer.load_state_dict(_optimizer_join(_load_tensors(opt_file, path), doc["optimizer"], optimizer))
+    except (KeyError, ValueError, RuntimeError) as e:
+        if str(e).startswith(str(opt_file)):
+            raise
+        raise ValueError(f"{opt_file}: does not fit this run's optimizer ({_first_problem(e)})") from None
     scheduler.load_state_dict(doc["scheduler"])
     rng_file = path / f"rng_rank{env.rank}.safetensors"
     if not rng_file.is_file():
         raise ValueError(f"{rng_file}: missing RNG state for rank {env.rank}")
-    set_rng_state(load_file(str(rng_file)), _read_json(path / f"rng_rank{env.rank}.json"))
+    set_rng_state(_load_tensors(rng_file, path), _read_json(path / f"rng_rank{env.rank}.json"))
     return doc
+
+
+def _load_tensors(f: Path, checkpoint: Path) -> dict[str, torch.Tensor]:
+    """safetensors.load_file, with a file that is cut short or not safetensors named in a ValueError."""
+    try:
+        return load_file(str(f))
+    except (SafetensorError, OSError) as e:
+        raise _unreadable(f, checkpoint, e) from None
+
+
+def _unreadable(f: Path, checkpoint: Path, e: Exception) -> ValueError:
+    return ValueError(f"{f}: not a readable safetensors file ({e}); delete {checkpoint} to resume from the "
+                      "checkpoint before it, or set train.resume = false")
+
+
+def _first_problem(e: Exception) -> str:
+    """The first specific line of a torch load error (its first line is only a heading)."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    return (lines[1] if len(lines) > 1 else lines[0] if lines else type(e).__name__).rstrip(".")

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -48,8 +49,31 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"config key {name!r} must be >= 1, got {getattr(self, name)}")
-        if self.lr < 0 or self.warmup_steps < 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise ValueError("config keys 'lr' and 'warmup_steps' must be >= 0 and 'min_lr_ratio' in [0, 1]")
+        for name in ("lr", "weight_decay", "adam_eps", "max_grad_norm", "dist_timeout_s", "grad_bucket_mb"):
+            _finite(self, name)
+        for name in ("seed", "warmup_steps", "save_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"config key {name!r} must be >= 0, got {getattr(self, name)}")
+        if self.lr < 0 or self.weight_decay < 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError("config keys 'lr' and 'weight_decay' must be >= 0 and 'min_lr_ratio' in [0, 1], got "
+                             f"{self.lr}, {self.weight_decay}, {self.min_lr_ratio}")
+        if len(self.adam_betas) != 2 or not all(0.0 <= b < 1.0 for b in self.adam_betas):
+            raise ValueError(f"config key 'adam_betas' must be two numbers in [0, 1), got {list(self.adam_betas)}")
+        if not self.adam_eps > 0 or not self.dist_timeout_s > 0 or not self.grad_bucket_mb > 0:
+            raise ValueError("config keys 'adam_eps', 'dist_timeout_s' and 'grad_bucket_mb' must be > 0, got "
+                             f"{self.adam_eps}, {self.dist_timeout_s}, {self.grad_bucket_mb}")
+        if self.device not in DEVICES:
+            raise ValueError(f"config key 'device' must be one of {list(DEVICES)}, got {self.device!r}")
+
+
+DEVICES = ("auto", "cpu", "cuda", "npu")
+
+
+def _finite(cfg: Any, name: str) -> None:
+    """A ValueError naming the key when the float field `name` is NaN or infinite."""
+    v = getattr(cfg, name)
+    if v is not None and not math.isfinite(v):
+        raise ValueError(f"config key {name!r} must be a finite number, got {v}")
 
 
 @dataclass
@@ -107,8 +131,16 @@ class GRPOConfig(TrainConfig):
             raise ValueError(f"config key 'loss_type' must be one of {LOSS_TYPES}, got {self.loss_type!r}")
         if self.scale_rewards not in SCALE_REWARDS:
             raise ValueError(f"config key 'scale_rewards' must be one of {SCALE_REWARDS}, got {self.scale_rewards!r}")
+        for name in ("temperature", "grammar_temperature", "top_p", "beta", "epsilon", "epsilon_high",
+                     "log_ratio_clamp", "adv_eps"):
+            _finite(self, name)
         if self.temperature <= 0 or self.epsilon < 0 or self.eps_high < 0 or self.beta < 0:
             raise ValueError("config keys 'temperature' must be > 0 and 'epsilon', 'epsilon_high', 'beta' >= 0")
+        if not 0.0 < self.top_p <= 1.0 or self.top_k < 0:
+            raise ValueError(f"config keys 'top_p' must be in (0, 1] and 'top_k' >= 0, got {self.top_p}, {self.top_k}")
+        if not self.log_ratio_clamp > 0 or self.adv_eps < 0 or self.ref_sync_every < 0:
+            raise ValueError("config keys 'log_ratio_clamp' must be > 0 and 'adv_eps', 'ref_sync_every' >= 0, got "
+                             f"{self.log_ratio_clamp}, {self.adv_eps}, {self.ref_sync_every}")
         if self.grammar_temperature is not None and not self.grammar_temperature > 0:
             raise ValueError(f"config key 'grammar_temperature' must be > 0, got {self.grammar_temperature}")
 
@@ -121,6 +153,7 @@ class SFTConfig(TrainConfig):
 
     def validate(self) -> None:
         super().validate()
+        _finite(self, "number_loss")
         if self.number_loss < 0:
             raise ValueError(f"config key 'number_loss' must be >= 0, got {self.number_loss}")
         if self.batch_size < 1:

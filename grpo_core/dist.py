@@ -54,11 +54,16 @@ def pick_device(requested: str, local_rank: int) -> torch.device:
     if requested == "auto":
         requested = "cuda" if torch.cuda.is_available() else ("npu" if _npu_available() else "cpu")
     if requested == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("config key 'train.device': 'cuda' requested but torch sees no CUDA device")
+        if local_rank >= torch.cuda.device_count():
+            raise ValueError(f"config key 'train.device': local rank {local_rank} but only "
+                             f"{torch.cuda.device_count()} CUDA device(s); start at most that many processes a node")
         torch.cuda.set_device(local_rank)
         return torch.device("cuda", local_rank)
     if requested == "npu":
         if not _npu_available():
-            raise ValueError("device 'npu' requested but torch_npu is not importable or sees no NPU")
+            raise ValueError("config key 'train.device': 'npu' requested but torch_npu is not importable or sees no NPU")
         torch.npu.set_device(local_rank)
         return torch.device("npu", local_rank)
     if requested == "cpu":

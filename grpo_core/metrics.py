@@ -74,7 +74,7 @@ class MetricsLogger:
     def truncate_after(self, step: int) -> None:
         if self.path is None or not self.path.is_file():
             return
-        kept = [ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+        kept = [ln for ln in _records(self.path) if json.loads(ln)["step"] <= step]  # a cut-short last line goes
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_text("".join(ln + "\n" for ln in kept))
         os.replace(tmp, self.path)
@@ -93,3 +93,21 @@ class MetricsLogger:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+def _records(path: Path) -> list[str]:
+    """The non-blank lines of a metrics file being resumed, each a JSON object with a "step". A last line cut
+    short, which a run killed while writing leaves, is dropped; a bad line before it is a ValueError naming it."""
+    lines = [(i, ln) for i, ln in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1)
+             if ln.strip()]
+    kept = []
+    for n, (i, ln) in enumerate(lines):
+        try:
+            rec = json.loads(ln)
+        except json.JSONDecodeError:
+            rec = None
+        if isinstance(rec, dict) and isinstance(rec.get("step"), int):
+            kept.append(ln)
+        elif n < len(lines) - 1:
+            raise ValueError(f"{path}:{i}: not a metrics record (a JSON object with an integer 'step')")
+    return kept

@@ -12,6 +12,7 @@ The model is built on the meta device and the tensors are assigned with a strict
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -21,12 +22,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from .intern_vit import InternViTConfig
 from .model import ARCHITECTURE, LM_CLASSES, VLM, VLMConfig
-from .tokenizer import IMG_CONTEXT, INTERNVL_TEMPLATES, PAD, Tokenizer
+from .tokenizer import IMG_CONTEXT, INTERNVL_TEMPLATES, PAD, Tokenizer, umask
 
 WEIGHTS, INDEX, CONFIG, TOKENIZER = "model.safetensors", "model.safetensors.index.json", "config.json", "tokenizer.json"
 SPM_TOKENIZER, TOKENIZER_CONFIG = "tokenizer.model", "tokenizer_config.json"
@@ -36,13 +37,50 @@ BOS_BY_DEFAULT = ("LlamaTokenizer", "LlamaTokenizerFast", "InternLM2Tokenizer", 
 
 
 def read_config(path: Path) -> tuple[VLMConfig, str]:
-    """config.json -> (config, key prefix to add to the file's tensor names)."""
+    """config.json -> (config, key prefix to add to the file's tensor names). A file that is not a JSON object, or
+    whose values have the wrong types, is a ValueError naming it."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no config.json")
     try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: invalid JSON ({e})") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: not a JSON object")
+    try:
+        cfg, prefix = _config_from(raw, path)
+        for part, name in ((cfg.lm, "lm"), (cfg.vision, "vision"), (cfg, "")):
+            _check_types(part, name)
+    except (TypeError, AttributeError, KeyError, IndexError) as e:
+        what = f"missing key {e}" if isinstance(e, KeyError) else str(e)
+        raise ValueError(f"{path}: not a valid checkpoint config ({what})") from None
+    return cfg, prefix
+
+
+def _check_types(cfg: Any, where: str) -> None:
+    """A TypeError naming the first field of config dataclass `cfg` whose value is not of its default's type (an
+    int field may not hold a string or a bool; a float field takes an int). None: nothing to check."""
+    if cfg is None:
+        return
+    for f in dataclasses.fields(cfg):
+        default, value = f.default, getattr(cfg, f.name)
+        if default is dataclasses.MISSING or default is None or dataclasses.is_dataclass(value):
+            continue
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif isinstance(default, (str, tuple)):
+            ok = isinstance(value, type(default))
+        else:
+            ok = True
+        if not ok:
+            raise TypeError(f"{where + '.' if where else ''}{f.name} is {value!r}, not a {type(default).__name__}")
+
+
+def _config_from(raw: dict, path: Path) -> tuple[VLMConfig, str]:
     arch = raw.get("architecture") or (raw.get("architectures") or [None])[0]
     if arch == ARCHITECTURE:
         return VLMConfig.from_dict(raw), ""
@@ -92,10 +130,18 @@ def _read_tensors(d: Path) -> dict[str, torch.Tensor]:
         raise FileNotFoundError(f"{d}: no {WEIGHTS} (or {INDEX})")
     out: dict[str, torch.Tensor] = {}
     for f in files:
-        with safe_open(str(f), framework="pt") as fh:
-            for k in fh.keys():
-                out[k] = fh.get_tensor(k)
+        out.update(read_safetensors(f))
     return out
+
+
+def read_safetensors(f: Path) -> dict[str, torch.Tensor]:
+    """Every tensor of one safetensors file; a file that is cut short, empty or not safetensors at all (what an
+    interrupted copy leaves) is a ValueError naming it."""
+    try:
+        with safe_open(str(f), framework="pt") as fh:
+            return {k: fh.get_tensor(k) for k in fh.keys()}
+    except (SafetensorError, OSError) as e:
+        raise ValueError(f"{f}: not a readable safetensors file ({e}); it may be cut short") from None
 
 
 def _list_keys(keys: set[str], limit: int = 8) -> str:
@@ -207,6 +253,7 @@ def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike, state: 
     d.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".tmp-"))
     try:
+        os.chmod(tmp, 0o777 & ~umask())  # mkdtemp makes it private; the renamed directory should not be
         state = dict(model.state_dict() if state is None else state)
         if model.cfg.lm.tie_word_embeddings:
             state.pop(f"language_model.{model.language_model.head_key}", None)  # safetensors refuses shared storage
@@ -217,6 +264,8 @@ def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike, state: 
         # What load_tokenizer reads besides tokenizer.json: whether conversations open with a BOS token.
         bos = {"add_bos_token": tok.bos_id is not None, "bos_token": tok.bos_token}
         (tmp / TOKENIZER_CONFIG).write_text(json.dumps(bos, indent=2) + "\n")
+        for f in tmp.iterdir():  # safetensors writes its file private
+            os.chmod(f, 0o666 & ~umask())
         old = None
         if d.exists():
             old = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".old-"))

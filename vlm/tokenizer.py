@@ -28,6 +28,14 @@ PROJECT_TOKENS = tuple(t for t in SPECIAL_TOKENS if t not in (IM_START, IM_END))
 ROLES = ("system", "user", "assistant")
 
 
+def umask() -> int:
+    """This process's umask (reading it means setting it, so it is set back at once). Files written through a
+    private temp file are chmod-ed to what a plain open would have given them."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @dataclass(frozen=True)
 class ChatTemplate:
     """How a conversation becomes tokens: each message opens with a special token and a header text, and closes
@@ -131,6 +139,7 @@ class Tokenizer:
         os.close(fd)
         try:
             self.tok.save(tmp)
+            os.chmod(tmp, 0o666 & ~umask())  # mkstemp's file is private; the renamed one should not be
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):

@@ -1,0 +1,171 @@
+"""Bad input to the engine and the checkpoints: a one-line error naming the key or the file, exit code 2, and no
+traceback. Out-of-range training keys; a device that is not there; a model directory whose weights or config are
+broken (what an interrupted copy leaves); a resume from a checkpoint that is cut short or is another model's; a
+metrics file cut short by a killed run. And the files a run writes are as readable as the umask says."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import stat
+
+import pytest
+import torch
+
+from data.schema import read_samples
+from drive_r1.cli import main
+from drive_r1.recipes.common import ModelSection, build_or_load, save_run_model, tokenizer_corpus
+from grpo_core.dist import pick_device
+
+
+def one_line_error(capsys, argv, *needles):
+    """Run the CLI in this process: exit code 2 and one stderr line that holds every needle."""
+    assert main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("drive-r1: error:"), lines
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    d = tmp_path_factory.mktemp("world")
+    assert main(["data", "synth", "--out", str(d), "--train", "8", "--val", "2", "--seed", "5", "--image-size", "56",
+                 "--no-progress"]) == 0
+    model, tok = build_or_load(ModelSection(preset="micro", vocab_size=512),
+                               tokenizer_corpus(read_samples(d / "train.jsonl")))
+    save_run_model(model, tok, d / "init", "")
+    return d
+
+
+def sft(world, out, *extra):
+    return ["train", "sft", "--config", "configs/micro/nocot.toml", "--set", f"out={out}",
+            "--set", f"data.train={world / 'train.jsonl'}", "--set", f"model.init={world / 'init' / 'model'}",
+            "--set", "train.progress=false", "--set", "train.batch_size=4", "--set", "train.micro_batch_size=4",
+            *extra]
+
+
+@pytest.mark.parametrize("setting, needles", [
+    ("train.lr=inf", ("'lr'", "finite")),
+    ("train.lr=nan", ("'lr'", "finite")),
+    ("train.adam_betas=[0.9]", ("'adam_betas'", "two numbers")),
+    ("train.adam_betas=[0.9, 1.5]", ("'adam_betas'",)),
+    ("train.seed=-3", ("'seed'", ">= 0")),
+    ("train.weight_decay=-5", ("'weight_decay'",)),
+    ("train.device=tpu", ("'device'", "tpu")),
+])
+def test_an_out_of_range_training_key_is_named_before_anything_runs(world, tmp_path, capsys, setting, needles):
+    one_line_error(capsys, sft(world, tmp_path / "o", "--set", setting), *needles)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("setting, needles", [
+    ("train.top_p=2", ("'top_p'",)),
+    ("train.top_k=-1", ("'top_k'",)),
+    ("train.adv_eps=-1", ("'adv_eps'",)),
+    ("train.log_ratio_clamp=0", ("'log_ratio_clamp'",)),
+    ("train.temperature=inf", ("'temperature'", "finite")),
+])
+def test_an_out_of_range_grpo_key_is_named(world, tmp_path, capsys, setting, needles):
+    argv = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
+            "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
+            "--set", setting]
+    one_line_error(capsys, argv, *needles)
+    assert not (tmp_path / "g").exists()
+
+
+def test_a_device_that_is_not_there_is_named(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="'train.device': 'cuda' requested but torch sees no CUDA device"):
+        pick_device("cuda", 0)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    with pytest.raises(ValueError, match="local rank 2 but only 2 CUDA device"):
+        pick_device("cuda", 2)
+
+
+def _copy_model(world, dst):
+    shutil.copytree(world / "init" / "model", dst)
+    return dst
+
+
+@pytest.mark.parametrize("damage", ["cut short", "empty", "garbage"])
+def test_a_broken_weights_file_is_named(world, tmp_path, capsys, damage):
+    d = _copy_model(world, tmp_path / "m")
+    f = d / "model.safetensors"
+    data = f.read_bytes()
+    f.write_bytes({"cut short": data[: len(data) // 3], "empty": b"", "garbage": os.urandom(4096)}[damage])
+    one_line_error(capsys, ["generate", "--model", str(d), "--prompt", "hi", "--max-new-tokens", "2"],
+                   str(f), "not a readable safetensors file")
+    one_line_error(capsys, ["eval", "--model", str(d), "--data", str(world / "val.jsonl")], str(f))
+
+
+@pytest.mark.parametrize("config, needle", [
+    ("[]", "not a JSON object"),
+    ("{\"architecture\": \"DriveR1VLM\"}", "missing key 'lm'"),
+    (None, "not a valid checkpoint config"),  # the saved config with a string where a layer count goes
+])
+def test_a_broken_config_json_is_named(world, tmp_path, capsys, config, needle):
+    d = _copy_model(world, tmp_path / "m")
+    f = d / "config.json"
+    if config is None:
+        raw = json.loads(f.read_text())
+        raw["lm"]["num_hidden_layers"] = "four"
+        config = json.dumps(raw)
+    f.write_text(config)
+    one_line_error(capsys, ["generate", "--model", str(d), "--prompt", "hi"], str(f), needle)
+
+
+def test_a_resume_from_a_cut_short_checkpoint_names_it_and_what_to_do(world, tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(sft(world, out, "--set", "train.steps=2", "--set", "train.save_every=1")) == 0
+    ckpt = out / "train" / "checkpoints" / "step-00000002"
+    f = ckpt / "model.safetensors"
+    f.write_bytes(f.read_bytes()[:1000])
+    one_line_error(capsys, sft(world, out, "--set", "train.steps=3"), str(f), "delete", str(ckpt))
+    shutil.rmtree(ckpt)  # as the message says: the run resumes from the checkpoint before it
+    capsys.readouterr()
+    assert main(sft(world, out, "--set", "train.steps=3")) == 0
+    steps = [json.loads(ln)["step"] for ln in (out / "train" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3]
+
+
+def test_a_resume_into_another_models_run_names_the_checkpoint(world, tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(sft(world, out, "--set", "train.steps=1")) == 0
+    other = tmp_path / "other"
+    model, tok = build_or_load(ModelSection(preset="micro", vocab_size=600),
+                               tokenizer_corpus(read_samples(world / "train.jsonl")))
+    save_run_model(model, tok, other, "")
+    capsys.readouterr()
+    one_line_error(capsys, sft(world, out, "--set", "train.steps=2", "--set", f"model.init={other / 'model'}"),
+                   "step-00000001", "does not fit this run's model", "train.out_dir")
+
+
+def test_a_metrics_line_cut_short_by_a_killed_run_is_dropped_on_resume(world, tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(sft(world, out, "--set", "train.steps=2", "--set", "train.save_every=1")) == 0
+    metrics = out / "train" / "metrics.jsonl"
+    good = metrics.read_text()
+    metrics.write_text(good + good.splitlines()[0][:40])  # a third record, cut off mid-write
+    assert main(sft(world, out, "--set", "train.steps=3")) == 0
+    assert [json.loads(ln)["step"] for ln in metrics.read_text().splitlines()] == [1, 2, 3]
+    lines = metrics.read_text().splitlines()
+    metrics.write_text("\n".join([lines[0], "{not json", lines[1]]) + "\n")  # a bad line in the middle is not
+    capsys.readouterr()
+    one_line_error(capsys, sft(world, out, "--set", "train.steps=4"), f"{metrics}:2", "not a metrics record")
+
+
+def test_a_saved_model_is_as_readable_as_the_umask_says(world, tmp_path):
+    old = os.umask(0o027)
+    try:
+        model, tok = build_or_load(ModelSection(init=str(world / "init" / "model")), [])
+        save_run_model(model, tok, tmp_path / "run", "")
+    finally:
+        os.umask(old)
+    d = tmp_path / "run" / "model"
+    assert stat.S_IMODE(d.stat().st_mode) == 0o750
+    for name in ("config.json", "model.safetensors", "tokenizer.json"):
+        assert stat.S_IMODE((d / name).stat().st_mode) == 0o640, name
