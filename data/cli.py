@@ -18,16 +18,18 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .baselines import dataset_stats
-from .schema import atomic_write_text, write_jsonl
+from .schema import atomic_write_text, umask_mode, write_jsonl
 from .world import CAMERAS, GENERATOR_VERSION, synth_sample
 
 
 def _write_bytes(path: Path, data: bytes) -> None:
-    """temp + rename without fsync: images are many and small; the JSONL that references them is fsynced."""
+    """temp + rename without fsync: images are many and small; the JSONL that references them is fsynced. The
+    image gets the umask's mode (`umask_mode`), not mkstemp's 0600."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

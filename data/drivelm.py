@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from .nuscenes import CAMERAS, VERSIONS, Converter, NuScenesDB, read_json, warn
-from .schema import DataError, PlanningSample, atomic_write_text, write_jsonl
+from .schema import DataError, PlanningSample, atomic_write_text, same_file, write_jsonl
 
 QA_DOMAIN = {
     "perception": "element recognition",
@@ -115,6 +115,17 @@ def _check_front_image(paths: Any, s: PlanningSample, conv: Converter, where: st
         raise DataError(f"{where}.image_paths.CAM_FRONT: {front!r} is not the sample's nuScenes image {expect!r}")
 
 
+def output_name(name: str | None, json_path: Path) -> str:
+    """The output file stem: --name, else the JSON file's stem. A --name that is empty, '.' or '..', or that holds a
+    path separator, would write outside --out or a hidden file, so it is refused."""
+    if name is None:
+        return json_path.stem
+    seps = {"/", os.sep} | ({os.altsep} if os.altsep else set())
+    if name in ("", ".", "..") or any(c in name for c in seps):
+        raise DataError(f"--name {name!r}: expected a file stem, not a path (no '/', not empty, '.' or '..')")
+    return name
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="drive-r1 data drivelm", description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True, help="DriveLM-nuScenes QA file, e.g. v1_1_train_nus.json")
@@ -128,6 +139,12 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
 
     json_path, dataroot, out = Path(args.json), Path(args.nuscenes), Path(args.out)
+    name = output_name(args.name, json_path)
+    jsonl, meta_json = out / f"{name}.jsonl", out / f"{name}.meta.json"
+    for path in (jsonl, meta_json):
+        if same_file(path, json_path):
+            raise DataError(f"{path}: would overwrite --json {json_path} (the input is never overwritten); "
+                            "choose another --name or --out")
     drivelm = read_json(json_path, "DriveLM file")
     db = NuScenesDB(dataroot, args.version or default_version(dataroot))
     conv = Converter(db, out, CAMERAS if args.all_cameras else ("CAM_FRONT",), not args.skip_image_check)
@@ -138,13 +155,11 @@ def main(argv: list[str]) -> int:
     if missing:
         warn(f"{json_path}: skipped {len(missing)} of {total} key frames whose sample token is not in "
              f"{db.t['sample'].path} (first: {missing[0]})")
-    name = args.name or json_path.stem
-    jsonl = out / f"{name}.jsonl"
     write_jsonl(jsonl, samples)
     meta = {"source": "drivelm", "json": str(json_path), "nuscenes_version": db.table_dir.name,
             "key_frames": total, "skipped_missing_sample": len(missing), "qa": sum(len(s.qa) for s in samples),
             "cameras": list(conv.cameras), **conv.stats}
-    atomic_write_text(out / f"{name}.meta.json", json.dumps(meta, indent=2) + "\n")
+    atomic_write_text(meta_json, json.dumps(meta, indent=2) + "\n")
     print(f"wrote {len(samples)} samples with {meta['qa']} QA pairs to {jsonl}"
           + (f" ({len(missing)} key frames skipped)" if missing else ""))
     return 0

@@ -49,7 +49,18 @@ import numpy as np
 
 from .meta_action import derive_command, derive_meta_action
 from .quaternion import EgoFrame, quat_to_matrix, wrap_angle
-from .schema import N_FUTURE, N_HISTORY, Agent, DataError, PlanningSample, atomic_write_text, write_jsonl
+from .schema import (
+    N_FUTURE,
+    N_HISTORY,
+    Agent,
+    DataError,
+    PlanningSample,
+    atomic_write_text,
+    read_text,
+    same_file,
+    write_jsonl,
+)
+from .schema import read_json as _read_json_file
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
 TABLES = ("scene", "log", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "sample_annotation",
@@ -86,13 +97,9 @@ def map_category(name: str) -> str | None:
 
 
 def read_json(path: Path, what: str) -> Any:
-    if not path.is_file():
-        raise DataError(f"{path}: missing {what}")
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise DataError(f"{path}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    """A whole-file JSON document; 'PATH: missing WHAT', a directory, non-UTF-8 bytes and bad JSON are one-line
+    DataErrors (`data.schema.read_json`)."""
+    return _read_json_file(path, f"missing {what}")
 
 
 class Table:
@@ -106,6 +113,8 @@ class Table:
         for i, r in enumerate(rows):
             if not isinstance(r, dict) or not isinstance(r.get("token"), str):
                 raise DataError(f"{path}: record {i}: missing string field 'token'")
+            if r["token"] in self.rows:
+                raise DataError(f"{path}: record {i}: duplicate token {r['token']!r} (a token names one record)")
             self.rows[r["token"]] = r
 
     def get(self, token: Any, ref: str) -> dict:
@@ -118,6 +127,21 @@ class Table:
         if name not in rec:
             raise DataError(f"{self.path}: record {rec['token']!r}: missing field {name!r}")
         return rec[name]
+
+    def text(self, rec: dict, name: str) -> str:
+        """A field that must be a string (a name, a channel, a file name, a token used as a key)."""
+        v = self.field(rec, name)
+        if not isinstance(v, str):
+            raise DataError(f"{self.path}: record {rec['token']!r}: field {name!r}: expected a string, got {v!r:.80}")
+        return v
+
+    def flag(self, rec: dict, name: str) -> bool:
+        """A field that must be a JSON true / false (a string such as "no" would read as true)."""
+        v = self.field(rec, name)
+        if not isinstance(v, bool):
+            raise DataError(f"{self.path}: record {rec['token']!r}: field {name!r}: expected true or false, "
+                            f"got {v!r:.80}")
+        return v
 
     def vec(self, rec: dict, name: str, n: int) -> list[float]:
         v = self.field(rec, name)
@@ -151,26 +175,26 @@ class NuScenesDB:
         sd, cs, sensor, sample = (self.t[k] for k in ("sample_data", "calibrated_sensor", "sensor", "sample"))
         self.keyframe_data: dict[str, dict[str, dict]] = {}  # sample token -> channel -> sample_data record
         for rec in sd.rows.values():
-            if not sd.field(rec, "is_key_frame"):
+            if not sd.flag(rec, "is_key_frame"):
                 continue
             calib = cs.get(sd.field(rec, "calibrated_sensor_token"),
                            f"sample_data {rec['token']}.calibrated_sensor_token")
             sens = sensor.get(cs.field(calib, "sensor_token"), f"calibrated_sensor {calib['token']}.sensor_token")
             s_tok = sd.field(rec, "sample_token")
             sample.get(s_tok, f"sample_data {rec['token']}.sample_token")
-            self.keyframe_data.setdefault(s_tok, {})[sensor.field(sens, "channel")] = rec
+            self.keyframe_data.setdefault(s_tok, {})[sensor.text(sens, "channel")] = rec
         ann = self.t["sample_annotation"]
         self.anns_by_sample: dict[str, dict[str, dict]] = {}  # sample token -> instance token -> annotation
         for rec in ann.rows.values():
             s_tok = ann.field(rec, "sample_token")
             sample.get(s_tok, f"sample_annotation {rec['token']}.sample_token")
             by_instance = self.anns_by_sample.setdefault(s_tok, {})
-            inst = ann.field(rec, "instance_token")
+            inst = ann.text(rec, "instance_token")
             if inst in by_instance:
                 raise DataError(f"{ann.path}: records {by_instance[inst]['token']!r} and {rec['token']!r} both "
                                 f"annotate instance {inst!r} in sample {s_tok!r}")
             by_instance[inst] = rec
-        self.scene_by_name = {self.t["scene"].field(r, "name"): r for r in self.t["scene"].rows.values()}
+        self.scene_by_name = {self.t["scene"].text(r, "name"): r for r in self.t["scene"].rows.values()}
         self._keyframes: dict[str, list[str]] = {}
 
     def keyframes(self, scene: dict) -> list[str]:
@@ -211,7 +235,7 @@ class NuScenesDB:
         inst = self.t["instance"].get(ann["instance_token"], f"sample_annotation {ann['token']}.instance_token")
         cat = self.t["category"].get(self.t["instance"].field(inst, "category_token"),
                                      f"instance {inst['token']}.category_token")
-        return self.t["category"].field(cat, "name")
+        return self.t["category"].text(cat, "name")
 
 
 def _unit(table: Table, rec: dict) -> list[float]:
@@ -234,7 +258,7 @@ class CanBus:
     def _load(self, scene_name: str) -> tuple[list[float], list[dict]] | None:
         if scene_name not in self._cache:
             path = self.dir / f"{scene_name}_pose.json"
-            if not (self.present and path.is_file()):
+            if not (self.present and path.exists()):  # a directory or a non-UTF-8 file there is an error
                 self._cache[scene_name] = None
             else:
                 msgs = read_json(path, "CAN bus file")
@@ -330,7 +354,8 @@ class Converter:
 
     def sample(self, sample_token: str, ref: str) -> PlanningSample:
         rec = self.db.t["sample"].get(sample_token, ref)
-        scene = self.db.t["scene"].get(rec["scene_token"], f"sample {sample_token}.scene_token")
+        scene_token = self.db.t["sample"].field(rec, "scene_token")
+        scene = self.db.t["scene"].get(scene_token, f"sample {sample_token}.scene_token")
         self._enter(scene)
         keys = self.db.keyframes(scene)
         if sample_token not in keys:
@@ -377,7 +402,9 @@ class Converter:
         out = []
         for cam in self.cameras:
             sd = self.db.keyframe_record(sample_token, cam)
-            path = self.db.dataroot / self.db.t["sample_data"].field(sd, "filename")
+            path = self.db.dataroot / self.db.t["sample_data"].text(sd, "filename")
+            if self.check_images and path.is_dir():
+                raise DataError(f"{path}: image of sample {sample_token!r} ({cam}) is a directory, not a file")
             if self.check_images and not path.is_file():
                 raise DataError(f"{path}: image of sample {sample_token!r} ({cam}) does not exist "
                                 "(pass --skip-image-check to convert without the blobs)")
@@ -411,10 +438,20 @@ class Converter:
         agents = []
         for inst, cat, track in tracks:
             placed = [next(poses) if a is not None else None for a in track]
-            w, length, _ = self.db.t["sample_annotation"].vec(track[0], "size", 3)
-            agents.append(Agent(id=inst, category=cat, size=[_r(length), _r(w)], pose=placed[0],
-                                future=placed[1:]))
+            size = _box_size(self.db.t["sample_annotation"], track[0])
+            agents.append(Agent(id=inst, category=cat, size=size, pose=placed[0], future=placed[1:]))
         return agents
+
+
+def _box_size(table: Table, ann: dict) -> list[float]:
+    """The schema's [length, width] of an annotation's box (nuScenes stores [w, l, h]), rounded as written; both
+    must be > 0, as data.schema requires of every agent."""
+    size = table.vec(ann, "size", 3)
+    length, w = _r(size[1]), _r(size[0])
+    if not (length > 0 and w > 0):
+        raise DataError(f"{table.path}: record {ann['token']!r}: field 'size': expected a width and length > 0 m, "
+                        f"got {size!r}")
+    return [length, w]
 
 
 def split_scenes(db: NuScenesDB, version: str, split: str, scenes_file: str | None) -> list[dict]:
@@ -423,9 +460,7 @@ def split_scenes(db: NuScenesDB, version: str, split: str, scenes_file: str | No
     if scenes_file is not None:
         names, seen = [], set()
         path = Path(scenes_file)
-        if not path.is_file():
-            raise DataError(f"{path}: no such scenes file")
-        for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        for lineno, line in enumerate(read_text(path, "no such scenes file").splitlines(), 1):
             name = line.split("#", 1)[0].strip()
             if not name:
                 continue
@@ -461,16 +496,19 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--skip-image-check", action="store_true", help="do not require the image files to exist")
     args = ap.parse_args(argv)
 
+    out = Path(args.out)
+    jsonl, meta_json = out / f"{args.split}.jsonl", out / f"{args.split}.meta.json"
+    for path in (jsonl, meta_json):
+        if args.scenes is not None and same_file(path, args.scenes):
+            raise DataError(f"{path}: would overwrite --scenes {args.scenes} (the input is never overwritten)")
     db = NuScenesDB(args.dataroot, args.version)
     scenes = split_scenes(db, args.version, args.split, args.scenes)
-    out = Path(args.out)
     conv = Converter(db, out, CAMERAS if args.all_cameras else ("CAM_FRONT",), not args.skip_image_check)
     samples = [s for scene in scenes for s in conv.scene_samples(scene)]
-    jsonl = out / f"{args.split}.jsonl"
     write_jsonl(jsonl, samples)
     meta = {"source": "nuscenes", "version": args.version, "split": args.split, "scenes": len(scenes),
             "scenes_file": args.scenes, "cameras": list(conv.cameras), **conv.stats}
-    atomic_write_text(out / f"{args.split}.meta.json", json.dumps(meta, indent=2) + "\n")
+    atomic_write_text(meta_json, json.dumps(meta, indent=2) + "\n")
     print(f"wrote {len(samples)} samples from {len(scenes)} scenes to {jsonl} "
           f"(ego status: {conv.stats['status_can']} CAN bus, {conv.stats['status_fd']} finite differences)")
     return 0

@@ -44,6 +44,7 @@ from .schema import (
     atomic_write_text,
     read_samples,
     relocate,
+    same_file,
     write_jsonl,
 )
 from .text import format_decision
@@ -299,23 +300,31 @@ def draft(sample: PlanningSample) -> tuple[dict[str, str], dict[str, Any]]:
             "long": f"{fact_line(f)} {domains} {meta}"}, f
 
 
+def meta_path(out: Path) -> Path:
+    """The side file of `--out`: its last suffix replaced by .meta.json (train.jsonl -> train.meta.json)."""
+    return out.with_suffix(".meta.json")
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(
         prog="drive-r1 data rp-cot",
         description="Draft the short and long RP-CoT of every sample from its own annotations (agents, ego status, "
                     "command, GT meta-action), for nuScenes or DriveLM samples that have none. Writes the samples "
-                    "with `cot` filled, and OUT.meta.json with the counts per decisive cue.")
+                    "with `cot` filled to OUT, and the counts per decisive cue to OUT with its last suffix replaced "
+                    "by .meta.json (--out cot/train.jsonl writes cot/train.meta.json).")
     ap.add_argument("--data", required=True, help="planning-sample JSONL (drive-r1 data nuscenes / drivelm)")
     ap.add_argument("--out", required=True, help="output JSONL (image paths are rewritten relative to it)")
     ap.add_argument("--keep-existing", action="store_true",
                     help="leave a sample that already has both CoTs as it is (default: every sample is redrafted)")
     args = ap.parse_args(argv)
     src, out = Path(args.data), Path(args.out)
-    if src.resolve() == out.resolve():
+    side = meta_path(out)
+    if same_file(out, src):
         raise DataError(f"{out}: --out must differ from --data (the input is never overwritten)")
-    samples = read_samples(src)
-    if not samples:
-        raise DataError(f"{src}: no samples")
+    if same_file(side, src):
+        raise DataError(f"{side}: the side file of --out {out} would overwrite --data (the input is never "
+                        "overwritten); choose another --out")
+    samples = read_samples(src)  # raises on a file with no samples
     cues: Counter[str] = Counter()
     kept = 0
     for s in samples:
@@ -329,7 +338,7 @@ def main(argv: list[str]) -> int:
     write_jsonl(out, [relocate(s, out.parent) for s in samples])  # image paths relative to the new file
     meta = {"source": str(src), "samples": len(samples), "drafted": len(samples) - kept, "kept": kept,
             "cues": dict(cues.most_common())}
-    atomic_write_text(out.with_suffix(".meta.json"), json.dumps(meta, indent=2) + "\n")
+    atomic_write_text(side, json.dumps(meta, indent=2) + "\n")
     print(f"drafted the RP-CoT of {meta['drafted']} of {len(samples)} samples into {out}; decisive cues: "
           + ", ".join(f"{k} {v}" for k, v in cues.most_common()))
     return 0

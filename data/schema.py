@@ -10,6 +10,7 @@ Writers write to a temporary file and rename it, so a crash never leaves a half-
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -85,18 +86,41 @@ def _fail(where: str, field_name: str, msg: str) -> DataError:
     return DataError(f"{where}: field '{field_name}': {msg}")
 
 
+def is_finite_number(v: Any) -> bool:
+    """An int or float (not a bool) that is finite as a float: an int too large for a float (a 400-digit number)
+    is not, where math.isfinite would raise OverflowError."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def _num(v: Any, where: str, name: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise _fail(where, name, f"expected a finite number, got {v!r}")
+    if not is_finite_number(v):
+        raise _fail(where, name, f"expected a finite number, got {_short(v)}")
     return float(v)
+
+
+def _short(v: Any, n: int = 80) -> str:
+    """repr(v) cut to n characters, so a 400-digit number or a huge list does not flood the one-line error."""
+    if isinstance(v, int) and v.bit_length() > 1024:
+        return "an integer too large for a float"
+    r = repr(v)
+    return r if len(r) <= n else r[: n - 3] + "..."
 
 
 def _is_vector(p: Any, dim: int) -> bool:
     """A list of `dim` finite numbers (bools excluded). The fast path: most records are valid, and a reader of
-    6,019 samples x 20 agents checks 800k points."""
-    return (
-        type(p) is list and len(p) == dim and all((type(c) is float or type(c) is int) and math.isfinite(c) for c in p)
-    )
+    6,019 samples x 20 agents checks 800k points. An int too large for a float is not a vector (the slow path
+    then names it)."""
+    try:
+        return type(p) is list and len(p) == dim and all(
+            (type(c) is float or type(c) is int) and math.isfinite(c) for c in p
+        )
+    except OverflowError:
+        return False
 
 
 def _points(v: Any, n: int, dim: int, where: str, name: str) -> list[list[float]]:
@@ -109,9 +133,17 @@ def _points(v: Any, n: int, dim: int, where: str, name: str) -> list[list[float]
             out.append([float(c) for c in p])
             continue
         if not isinstance(p, list) or len(p) != dim:
-            raise _fail(where, f"{name}[{i}]", f"expected {dim} numbers, got {p!r}")
+            raise _fail(where, f"{name}[{i}]", f"expected {dim} numbers, got {_short(p)}")
         out.append([_num(c, where, f"{name}[{i}]") for c in p])
     return out
+
+
+def _size(v: Any, where: str, name: str) -> list[float]:
+    """An agent box [length, width]: two finite numbers, both > 0 (a box of no or negative extent hits nothing)."""
+    size = _points([v], 1, 2, where, name)[0]
+    if not (size[0] > 0 and size[1] > 0):
+        raise _fail(where, name, f"expected [length, width] > 0 metres, got {_short(v)}")
+    return size
 
 
 def _str(v: Any, where: str, name: str, choices: Iterable[str] | None = None) -> str:
@@ -175,7 +207,7 @@ def sample_from_json(obj: Any, where: str, root: str = "") -> PlanningSample:
             Agent(
                 id=str(_require(a, "id", where, w)),
                 category=_str(_require(a, "category", where, w), where, f"{w}.category"),
-                size=_points([_require(a, "size", where, w)], 1, 2, where, f"{w}.size")[0],
+                size=_size(_require(a, "size", where, w), where, f"{w}.size"),
                 pose=_points([_require(a, "pose", where, w)], 1, 3, where, f"{w}.pose")[0],
                 future=fut_ok,
             )
@@ -198,20 +230,81 @@ def sample_from_json(obj: Any, where: str, root: str = "") -> PlanningSample:
     )
 
 
-def iter_jsonl(path: str | os.PathLike) -> Iterator[tuple[str, Any]]:
-    """(where, decoded object) for each non-blank line; `where` is 'FILE:LINE'. Bad JSON raises DataError."""
+def require_file(path: str | os.PathLike, missing: str = "no such file") -> Path:
+    """`path` as a Path when it is a file; else a DataError naming it: 'PATH: is a directory, not a file', or
+    'PATH: <missing>' (default 'no such file'). Every reader of a user's file goes through this."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, not a file")
     if not path.is_file():
-        raise DataError(f"{path}: no such file")
+        raise DataError(f"{path}: {missing}")
+    return path
+
+
+def _not_utf8(path: Path) -> DataError:
+    """'PATH:LINE: not UTF-8 text' for the first line of `path` that does not decode (no UTF-8 sequence holds a
+    newline byte, so decoding line by line finds it exactly). Only called once a decode has failed."""
+    with open(path, "rb") as f:
+        lineno = next((i for i, raw in enumerate(f, 1) if not _decodes(raw)), 1)
+    return DataError(f"{path}:{lineno}: not UTF-8 text")
+
+
+def _decodes(raw: bytes) -> bool:
+    try:
+        raw.decode("utf-8")
+        return True
+    except UnicodeDecodeError:
+        return False
+
+
+def read_text(path: str | os.PathLike, missing: str = "no such file") -> str:
+    """The whole of a user's text file (`require_file`'s errors); a file that is not UTF-8 (a gzip, an image)
+    raises DataError 'PATH:LINE: not UTF-8 text'."""
+    path = require_file(path, missing)
+    try:
+        with open(path, encoding="utf-8") as f:
+            return f.read()
+    except UnicodeDecodeError:
+        raise _not_utf8(path) from None
+
+
+def _lines(path: Path) -> Iterator[tuple[int, str]]:
+    """(line number, line) of a UTF-8 text file, read lazily; bytes that are not UTF-8 raise DataError."""
     with open(path, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            where = f"{path}:{lineno}"
-            try:
-                yield where, json.loads(line)
-            except json.JSONDecodeError as e:
-                raise DataError(f"{where}: not valid JSON ({e.msg})") from None
+        try:
+            yield from enumerate(f, 1)
+        except UnicodeDecodeError:
+            raise _not_utf8(path) from None
+
+
+def parse_json(text: str, where: str, position: bool = False) -> Any:
+    """json.loads, with every way it can fail (bad syntax, an integer of more than 4,300 digits, nesting too deep
+    for the decoder) as DataError 'WHERE: not valid JSON (...)'; `position` adds the syntax error's line and
+    column (for a whole-file document)."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        at = f" at line {e.lineno} column {e.colno}" if position else ""
+        raise DataError(f"{where}: not valid JSON ({e.msg}{at})") from None
+    except (ValueError, RecursionError) as e:
+        reason = "nested too deeply" if isinstance(e, RecursionError) else str(e).split(":")[0]
+        raise DataError(f"{where}: not valid JSON ({reason})") from None
+
+
+def read_json(path: str | os.PathLike, missing: str = "no such file") -> Any:
+    """A user's whole-file JSON document, with `read_text`'s and `parse_json`'s one-line errors."""
+    return parse_json(read_text(path, missing), str(path), position=True)
+
+
+def iter_jsonl(path: str | os.PathLike) -> Iterator[tuple[str, Any]]:
+    """(where, decoded object) for each non-blank line; `where` is 'FILE:LINE'. A missing path, a directory, bytes
+    that are not UTF-8 and bad JSON raise DataError."""
+    path = require_file(path)
+    for lineno, line in _lines(path):
+        if not line.strip():
+            continue
+        where = f"{path}:{lineno}"
+        yield where, parse_json(line, where)
 
 
 def iter_samples(path: str | os.PathLike, check_images: bool = False) -> Iterator[PlanningSample]:
@@ -221,6 +314,8 @@ def iter_samples(path: str | os.PathLike, check_images: bool = False) -> Iterato
         s = sample_from_json(obj, where, root)
         if check_images:
             for i, p in enumerate(s.image_paths()):
+                if p.is_dir():
+                    raise _fail(where, f"images[{i}].path", f"image file {p} is a directory, not a file")
                 if not p.is_file():
                     raise _fail(where, f"images[{i}].path", f"image file {p} does not exist")
                 problem = _unreadable(p)
@@ -242,7 +337,11 @@ def _unreadable(path: Path) -> str:
 
 
 def read_samples(path: str | os.PathLike, check_images: bool = False) -> list[PlanningSample]:
+    """Every sample of a JSONL dataset (`iter_samples`). A file without one (empty, or only blank lines) and a
+    repeated id raise DataError: no command should run on nothing."""
     samples = list(iter_samples(path, check_images))
+    if not samples:
+        raise DataError(f"{path}: no samples")
     seen: set[str] = set()
     for s in samples:
         if s.id in seen:
@@ -251,9 +350,31 @@ def read_samples(path: str | os.PathLike, check_images: bool = False) -> list[Pl
     return samples
 
 
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether writing path `a` would replace file `b`: the same resolved path, or (both existing) the same file
+    through a hard link."""
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    return a.exists() and b.exists() and os.path.samefile(a, b)
+
+
+@functools.cache
+def umask_mode() -> int:
+    """The mode a new file gets under this process's umask: 0o666 & ~umask (0o644 under the usual 022).
+    `tempfile.mkstemp` creates 0600 files, so a writer that renames one into place chmods it to this first.
+    Read once (os.umask can only be read by setting it); call `umask_mode.cache_clear()` after changing it."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write to a temp file in the same directory, fsync, then rename over `path`."""
+    """Write to a temp file in the same directory, fsync, then rename over `path`. The file gets the mode an
+    ordinary open() would give it (`umask_mode`), not mkstemp's 0600."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, not a file")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -261,6 +382,7 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -4,15 +4,15 @@
                    [--json]
 
 PRED.jsonl has one object per line: {"id": ..., "text": "<raw model output>"} or {"id": ..., "trajectory": [[x, y]
-x 6]}. Every sample in VAL is scored: one without a (parseable) prediction counts as a failure. Prediction ids
-that are unknown or repeated (the first line wins) are reported with their counts.
+x 6]}. Every sample in VAL is scored: one without a (parseable) prediction counts as a failure. A prediction id
+that is not a sample of VAL (predictions of another split), and a PRED with no line at all, are errors; repeated
+ids (the first line wins) are reported with their counts.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +20,7 @@ from typing import Any, Iterable, Mapping, Sequence, Union
 
 import numpy as np
 
-from data.schema import N_FUTURE, PlanningSample, iter_jsonl, read_samples
+from data.schema import N_FUTURE, PlanningSample, is_finite_number, iter_jsonl, read_samples
 
 from .metrics import COLLISION_MODES, PROTOCOLS, planning_metrics
 from .parse import MAX_ABS_COORD, Parsed, parse_output, points_array
@@ -44,31 +44,57 @@ class IdReport:
 
 
 def _check_points(v: Any, where: str) -> list[list[float]]:
+    """A JSON `trajectory` field: N_FUTURE [x, y] pairs of finite numbers (an int too large for a float, such as a
+    400-digit one, is not finite), else a one-line ValueError naming file:line."""
     ok = isinstance(v, list) and len(v) == N_FUTURE and all(
-        isinstance(p, list) and len(p) == 2 and all(
-            isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in p
-        ) for p in v
+        isinstance(p, list) and len(p) == 2 and all(is_finite_number(c) for c in p) for p in v
     )
     if not ok:
-        raise ValueError(f"{where}: field 'trajectory': expected {N_FUTURE} [x, y] finite numbers, got {v!r:.80}")
+        got = "an integer too large for a float" if _has_huge_int(v) else f"{v!r:.80}"
+        raise ValueError(f"{where}: field 'trajectory': expected {N_FUTURE} [x, y] finite numbers, got {got}")
     return v
 
 
+def _has_huge_int(v: Any) -> bool:
+    """Whether a trajectory's [x, y] pairs hold an int that no float can hold (named so in the error)."""
+    coords = [c for p in v if isinstance(p, list) for c in p] if isinstance(v, list) else []
+    return any(isinstance(c, int) and not isinstance(c, bool) and not is_finite_number(c) for c in coords)
+
+
 def read_predictions(path: str | Path) -> list[tuple[str, Prediction]]:
-    """[(id, text or points)] in file order. A malformed line raises ValueError naming file:line and field."""
+    """[(id, text or points)] in file order. A malformed line raises ValueError naming file:line and field; a
+    file with no prediction at all (empty, or only blank lines) raises 'FILE: no predictions'."""
     out: list[tuple[str, Prediction]] = []
     for where, obj in iter_jsonl(path):
         if not isinstance(obj, dict):
             raise ValueError(f"{where}: expected a JSON object, got {type(obj).__name__}")
         if not isinstance(obj.get("id"), str):
-            raise ValueError(f"{where}: field 'id': expected a string, got {obj.get('id')!r}")
+            raise ValueError(f"{where}: field 'id': expected a string, got {obj.get('id')!r:.80}")
         has_text, has_traj = "text" in obj, "trajectory" in obj
         if has_text == has_traj:
             raise ValueError(f"{where}: expected exactly one of 'text' or 'trajectory'")
         if has_text and not isinstance(obj["text"], str):
             raise ValueError(f"{where}: field 'text': expected a string, got {type(obj['text']).__name__}")
         out.append((obj["id"], obj["text"] if has_text else _check_points(obj["trajectory"], where)))
+    if not out:
+        raise ValueError(f"{path}: no predictions")
     return out
+
+
+def check_ids(rep: IdReport, n_predictions: int, predictions_path: str | Path, data_path: str | Path) -> None:
+    """`drive-r1 score`'s id rule: every prediction id must be a sample of the data (ids of another split would
+    be scored as all-missing), so an unknown id is a ValueError naming the predictions file and the first one.
+    Repeated ids (the first line wins) and data ids without a prediction (failures) are allowed."""
+    if not rep.unknown:
+        return
+    first = rep.unknown[0]
+    if rep.matched == 0:
+        raise ValueError(f"{predictions_path}: none of its {n_predictions} prediction ids is a sample id of "
+                         f"{data_path} (first: {first!r}); predictions of another split?")
+    k = len(rep.unknown)
+    verb = "has an id that is" if k == 1 else "have ids that are"
+    raise ValueError(f"{predictions_path}: {k} of its {n_predictions} predictions {verb} not a sample id of "
+                     f"{data_path} (first: {first!r})")
 
 
 def match_predictions(
@@ -98,8 +124,12 @@ def match_predictions(
 
 def _points_prediction(sid: str, p: Prediction) -> Parsed:
     """A point-list prediction: a wrong shape is the caller's bug (ValueError); NaN / far-out values are failures
-    with the parser's statuses, as they would be in text."""
-    pts = np.asarray(p, dtype=np.float64)
+    with the parser's statuses, as they would be in text (an int too large for a float is non_finite, as its
+    digits would be in text)."""
+    try:
+        pts = np.asarray(p, dtype=np.float64)
+    except OverflowError:
+        return Parsed(None, None, "non_finite")
     if pts.shape != (N_FUTURE, 2):
         raise ValueError(f"prediction for {sid!r}: expected {N_FUTURE} (x, y) points, got shape {pts.shape}")
     if not np.isfinite(pts).all():
@@ -185,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     samples = read_samples(args.data)
     preds = read_predictions(args.predictions)
     _, rep = match_predictions(samples, preds)
+    check_ids(rep, len(preds), args.predictions, args.data)
     result = score_predictions(samples, preds, args.protocol, args.collision)
     print(rep.line(), file=sys.stderr if args.json else sys.stdout)
     if args.json:

@@ -66,7 +66,6 @@ def test_cli_json_and_id_report(tmp_path, capsys):
     data, pred = _write(tmp_path, [
         {"id": "a", "text": _text(GT)},
         {"id": "a", "text": "a second line for a is ignored"},
-        {"id": "zzz", "text": _text(GT)},
         {"id": "c", "trajectory": [list(p) for p in OFF]},
     ])
     assert drive_r1(["score", "--data", data, "--predictions", pred, "--json"]) == 0
@@ -74,7 +73,7 @@ def test_cli_json_and_id_report(tmp_path, capsys):
     result = json.loads(out.strip().splitlines()[-1])
     assert set(result) == {"protocol", "n", "parse_failures", "l2", "collision", "rewards"}
     assert result["parse_failures"] == 1  # 'b' is missing
-    assert "matched 2, unknown 1, duplicate 1, missing 1" in err
+    assert "matched 2, unknown 0, duplicate 1, missing 1" in err  # an unknown id is an error: test_bad_input_data
     assert drive_r1(["score", "--data", data, "--predictions", pred, "--protocol", "uniad"]) == 0
     out, _ = capsys.readouterr()
     lines = out.splitlines()
