@@ -9,14 +9,13 @@ matplotlib comes from the `plot` extra.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import textwrap
 from pathlib import Path
 
-from data.schema import read_samples
-from rewards.cli import read_predictions
+from data.schema import iter_jsonl, read_samples
+from rewards.cli import check_ids, match_predictions, read_predictions
 
 
 def _plt():
@@ -87,23 +86,32 @@ def draw_sample(sample, pred: str | list | None, path: Path) -> None:
 
 
 def _rows(path: str | Path) -> list[dict]:
-    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-    rows = [r for r in rows if "step" in r]
+    """The JSON objects with a 'step' key of a metrics JSONL; a bad line raises naming FILE:LINE."""
+    rows = [r for _, r in iter_jsonl(path) if isinstance(r, dict) and "step" in r]
     if not rows:
         raise ValueError(f"{path}: no metric rows with a 'step' key")
     return rows
 
 
+Curves = tuple[list[dict], list[dict], Path]  # (metrics rows, eval rows, the eval.jsonl path)
+
+
+def read_curves(metrics_path: str | Path) -> Curves:
+    """The rows `plot_curves` draws: the metrics JSONL's and those of the `eval.jsonl` beside it, if any."""
+    rows = _rows(metrics_path)
+    eval_path = Path(metrics_path).with_name("eval.jsonl")
+    return rows, _rows(eval_path) if eval_path.is_file() else [], eval_path
+
+
 EVAL_REWARDS = ("eval/reward_total", "eval/paper_reward_total", "eval/sampled_reward_total")
 
 
-def plot_curves(metrics_path: str | Path, path: Path) -> list[str]:
+def plot_curves(metrics_path: str | Path, path: Path, curves: Curves | None = None) -> list[str]:
     """Reward (total and per component) and KL against step from a GRPO metrics JSONL, and the held-out check
-    (reward and L2 Avg) from the `eval.jsonl` beside it when there is one. Returns the keys drawn."""
+    (reward and L2 Avg) from the `eval.jsonl` beside it when there is one. Returns the keys drawn. `curves`:
+    what `read_curves(metrics_path)` returned, when the caller has read them already."""
     plt = _plt()
-    rows = _rows(metrics_path)
-    eval_path = Path(metrics_path).with_name("eval.jsonl")
-    evals = _rows(eval_path) if eval_path.is_file() else []
+    rows, evals, eval_path = curves if curves is not None else read_curves(metrics_path)
     reward_keys = sorted(k for k in rows[0] if k.startswith("reward/") and k.endswith("mean"))
     kl_keys = [k for k in rows[0] if k.split("/")[-1] in ("kl", "kl_mean")]
     fig, axes = plt.subplots(1, 3 if evals else 2, figsize=(16 if evals else 11, 4))
@@ -156,15 +164,20 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--metrics", help="a GRPO run's metrics.jsonl: also plot reward and KL curves, and the held-out "
                     "check from the eval.jsonl beside it")
     ap.add_argument("--out", required=True, help="output directory for the PNGs")
-    ap.add_argument("--n", type=int, default=4, help="number of samples to draw (default 4)")
+    ap.add_argument("--n", type=int, default=4, help="number of samples to draw (default 4; 0 = none)")
     args = ap.parse_args(argv)
+    if args.n < 0:
+        raise ValueError(f"--n must be >= 0 (got {args.n})")
     out = Path(args.out)
-    samples = read_samples(args.data)
+    samples = read_samples(args.data)  # an empty file is refused there, an empty predictions file in the next line
     preds = dict(read_predictions(args.predictions)) if args.predictions else {}
-    for s in samples[: max(args.n, 0)]:
+    if args.predictions:  # `score`'s rule: every prediction id names a sample of --data
+        check_ids(match_predictions(samples, preds)[1], len(preds), args.predictions, args.data)
+    curves = read_curves(args.metrics) if args.metrics else None  # every input read before any picture is written
+    for s in samples[: args.n]:
         draw_sample(s, preds.get(s.id), out / f"sample_{s.id}.png")
     print(f"wrote {min(args.n, len(samples))} sample pictures to {out}")
     if args.metrics:
-        keys = plot_curves(args.metrics, out / "grpo_curves.png")
+        keys = plot_curves(args.metrics, out / "grpo_curves.png", curves)
         print(f"wrote {out / 'grpo_curves.png'} ({', '.join(keys)})")
     return 0

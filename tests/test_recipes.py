@@ -284,7 +284,7 @@ def test_eval_given_cot_on_a_no_cot_model_is_a_one_line_error(world, tmp_path):
         (run / "model" / f.name).write_bytes(f.read_bytes())
     (run / "config.toml").write_text('target = "none"\n')
     one_line_error(cli("eval", "--model", str(run / "model"), "--data", str(world / "val.jsonl"), "--given-cot",
-                       "short"), "given_cot")
+                       "short"), "--given-cot")
 
 
 @pytest.mark.parametrize("bad", [["mode_kl_weight=-1"], ["mode_kl_weight=30", "train.beta=0"],

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
 
 import torch
 
 from . import chat
 from .checkpoint import load_pretrained
-from .image import load_tiles, normalise
+from .image import MAX_TILES, load_tiles, normalise
 from .model import VLMPrompt
 from .sampler import SamplingParams
 
@@ -33,14 +35,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str]) -> int:
-    args = build_parser().parse_args(argv)
+SEED_MAX = 2**63 - 1  # torch.Generator.manual_seed takes a 64-bit integer
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """The flag values that need no model, checked before it loads: a ValueError naming the flag."""
     if args.max_new_tokens < 1:
         raise ValueError(f"--max-new-tokens must be >= 1 (got {args.max_new_tokens})")
-    if args.max_tiles < 0:
-        raise ValueError(f"--max-tiles must be 0 (the model's rule) or a tile count, got {args.max_tiles}")
+    if not 0 <= args.max_tiles <= MAX_TILES:
+        raise ValueError(f"--max-tiles must be 0 (the model's rule) or a tile count from 1 to {MAX_TILES}, "
+                         f"got {args.max_tiles}")
+    if not (math.isfinite(args.temperature) and args.temperature > 0):
+        raise ValueError(f"--temperature must be a finite number > 0 (got {args.temperature}); use --greedy for "
+                         "argmax decoding")
     if not 0.0 < args.top_p <= 1.0:
         raise ValueError(f"--top-p must be in (0, 1] (got {args.top_p})")
+    if args.top_k < 0:
+        raise ValueError(f"--top-k must be >= 0, 0 = off (got {args.top_k})")
+    if not 0 <= args.seed <= SEED_MAX:
+        raise ValueError(f"--seed must be in [0, 2**63 - 1] (got {args.seed})")
+    for f in args.image:  # a missing file is found when it is read, after the checks that need the model
+        if os.path.isdir(f):
+            raise ValueError(f"--image {f}: is a directory, not an image file")
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    check_args(args)
     model, tok = load_pretrained(args.model)
     model.eval()
     cfg = model.cfg

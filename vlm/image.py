@@ -17,6 +17,8 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+MAX_TILES = 40  # the most tiles an image budget may name (model.max_tiles, generate --max-tiles)
+
 def resized_rgb(img: Image.Image, size: int) -> torch.Tensor:
     """PIL image -> [3, size, size] uint8 RGB, resized with BICUBIC: what `to_tensor` normalises, in a quarter of
     its bytes (so a cache of many images keeps these)."""

@@ -7,9 +7,11 @@ prompts (the VLM reads their `input_ids` and `pixel_values`).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
+import tempfile
 import threading
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -31,13 +33,12 @@ from drive_r1.config import ConfigError, load_config, to_toml
 from grpo_core.policy import Completions
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_pretrained, preset, save_pretrained
 from vlm.grammar import TokenGrammar, trajectory_grammar
-from vlm.image import image_dims, load_tiles, normalise, tile_budget, tile_count
+from vlm.image import MAX_TILES, image_dims, load_tiles, normalise, tile_budget, tile_count
 from vlm.tokenizer import PAD, TRAJ_CLOSE, TRAJ_OPEN
 
 SYSTEM_PROMPT_QA = "You are a driving assistant. Answer each numbered question about the camera images briefly."
 IMAGE_MODES = ("real", "blank", "drop")
 IMAGE_CACHE_BYTES = 4 << 30  # per process: what ImageStore keeps of the decoded images
-MAX_TILES = 40  # the ceiling of model.max_tiles
 
 
 @dataclass
@@ -436,3 +437,73 @@ __all__ = [
     "plan_prompt", "qa_messages", "qa_answer_text", "split_qa_answers", "plan_messages", "stop_token_ids",
     "save_run_model", "tokenizer_corpus", "parse_recipe_args", "tokenizer_grammar", "check_text_format",
 ]
+
+
+# ---- command-line checks the recipes share: before a model loads ---------------------------------------
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    value = _int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0 (for --limit, 0 = all)."""
+    value = _int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or a positive integer, got {value}")
+    return value
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
+
+
+def _writable(directory: Path) -> str | None:
+    """None when a file can be created in the existing `directory`, else why not (a probe file, removed)."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=directory, prefix=".drive-r1-probe.")
+    except OSError as e:
+        return e.strerror or type(e).__name__
+    os.close(fd)
+    os.unlink(probe)
+    return None
+
+
+def _check_creatable(path: Path, flag: str) -> None:
+    """The nearest existing ancestor of `path` is a directory this process can write in."""
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{flag} {path}: {parent} is a file, not a directory")
+    problem = _writable(parent)
+    if problem:
+        raise ValueError(f"{flag} {path}: cannot write in {parent} ({problem})")
+
+
+def check_out_dir(path: str | Path, flag: str = "--out") -> None:
+    """Fail early, naming `flag`, when output directory `path` cannot be created or written in."""
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise ValueError(f"{flag} {path}: is a file, not a directory")
+        problem = _writable(path)
+        if problem:
+            raise ValueError(f"{flag} {path}: cannot write in it ({problem})")
+        return
+    _check_creatable(path, flag)
+
+
+def check_out_file(path: str | Path, flag: str = "--out") -> None:
+    """Fail early, naming `flag`, when output file `path` is a directory or cannot be created."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag} {path}: is a directory, not a file")
+    _check_creatable(path, flag)

@@ -25,9 +25,12 @@ from data.text import TRAJ_OPEN, format_target
 from drive_r1.recipes.common import (
     IMAGE_MODES,
     ImageStore,
+    check_out_dir,
     decode_completions,
     model_and_samples,
+    non_negative_int,
     plan_prompt,
+    positive_int,
     rank_zero,
     stop_token_ids,
     tokenizer_grammar,
@@ -40,8 +43,9 @@ from rewards.cli import markdown_table, score_predictions
 from vlm import VLM, SamplingParams, Tokenizer, load_pretrained
 
 
-def model_uses_cot(model_dir: str | Path) -> bool:
-    """A model trained with trajectory-only targets is prompted without CoT. The run's config.toml says which."""
+def run_cot_setting(model_dir: str | Path) -> bool | None:
+    """Whether the run that wrote `model_dir` trained with CoT targets, as its config.toml says; None when it does
+    not say (no config.toml beside the model, or one without `target` / `cot`)."""
     cfg = Path(model_dir).parent / "config.toml"
     if cfg.is_file():
         recipe = tomllib.loads(cfg.read_text())
@@ -49,7 +53,13 @@ def model_uses_cot(model_dir: str | Path) -> bool:
             return recipe["target"] != "none"
         if "cot" in recipe:
             return bool(recipe["cot"])
-    return True
+    return None
+
+
+def model_uses_cot(model_dir: str | Path) -> bool:
+    """A model trained with trajectory-only targets is prompted without CoT. The run's config.toml says which."""
+    setting = run_cot_setting(model_dir)
+    return True if setting is None else setting
 
 
 NUMBER_MODES = ("argmax", "median")
@@ -98,6 +108,8 @@ def generate_predictions(
     syntax failures into plans, which are then scored."""
     if numbers not in NUMBER_MODES:
         raise ValueError(f"numbers must be one of {list(NUMBER_MODES)} (got {numbers!r})")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1 (got {batch_size})")
     if given_cot is not None and (given_cot not in GIVEN_COT or not cot):
         raise ValueError(f"given_cot must be one of {list(GIVEN_COT)}, for a CoT model (got {given_cot!r})")
     if given_cot is not None and model.position_jump is not None:
@@ -159,11 +171,18 @@ def evaluate(
     given_cot: str | None = None,
     constrain: bool = False,
 ) -> dict[str, dict]:
-    """{variant: score dict} for variants in {'image', 'no_image'}; predictions and scores written under `out`."""
-    samples = model_and_samples(model_dir, data, limit)
+    """{variant: score dict} for variants in {'image', 'no_image'}; predictions and scores written under `out`.
+    Bad arguments (an --out that cannot be written, --given-cot on a no-CoT model, no samples) fail before the
+    model loads."""
+    if out:
+        check_out_dir(out)
+    samples = model_and_samples(model_dir, data, limit)  # an empty file is refused there
+    cot = model_uses_cot(model_dir) if cot is None else cot
+    if given_cot is not None and not cot:
+        raise ValueError(f"--given-cot needs a CoT model, and --model {model_dir} is a no-CoT one (its run's "
+                         "config.toml trains without CoT)")
     env = init_distributed("auto")
     model, tok = load_pretrained(model_dir, device=env.device)
-    cot = model_uses_cot(model_dir) if cot is None else cot
     results = {}
     for variant in variants:
         t0 = time.perf_counter()
@@ -242,9 +261,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--protocol", choices=["stp3", "uniad"], default="stp3")
     ap.add_argument("--collision", choices=["grid", "polygon"], default="grid")
     ap.add_argument("--out", help="directory for predictions_*.jsonl and scores.json")
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--max-new-tokens", type=int, default=256)
-    ap.add_argument("--limit", type=int, default=0, help="evaluate only the first N samples")
+    ap.add_argument("--batch-size", type=positive_int, default=32)
+    ap.add_argument("--max-new-tokens", type=positive_int, default=256)
+    ap.add_argument("--limit", type=non_negative_int, default=0, help="evaluate only the first N samples (0 = all)")
     ap.add_argument("--bf16", action="store_true", help="generate under bfloat16 autocast")
     ap.add_argument("--numbers", choices=NUMBER_MODES, default="argmax",
                     help="how greedy decoding writes number tokens: plain argmax (default), or the median of the "

@@ -26,9 +26,11 @@ from tqdm import tqdm
 from drive_r1.recipes.common import (
     DrivePrompt,
     ImageStore,
+    check_out_file,
     completion_ids,
     decode_completions,
     model_and_samples,
+    non_negative_int,
     qa_answer_text,
     qa_messages,
     split_qa_answers,
@@ -113,10 +115,15 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--model", required=True, help="checkpoint directory (e.g. the stage-1 model)")
     ap.add_argument("--data", required=True, help="planning samples JSONL with qa (the val set)")
     ap.add_argument("--out", help="write the result as JSON here")
-    ap.add_argument("--limit", type=int, default=0, help="score only the first N samples (0 = all)")
+    ap.add_argument("--limit", type=non_negative_int, default=0, help="score only the first N samples (0 = all)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     args = ap.parse_args(argv)
+    if args.out:
+        check_out_file(args.out)
     samples = model_and_samples(args.model, args.data, args.limit)
+    if not any(s.qa for s in samples):
+        raise ValueError(f"{args.data}: no QA pairs in its {'first ' * bool(args.limit)}{len(samples)} samples "
+                         "(eval-qa needs samples with qa, e.g. the val set)")
     model, tok = load_pretrained(args.model)
     image = qa_scores(model, tok, samples, "real", progress=not args.no_progress)
     blank = qa_scores(model, tok, samples, "blank", progress=not args.no_progress)
