@@ -29,10 +29,12 @@ class UserError(Exception):
     """An error caused by the user's input; printed as one line, exit code 2."""
 
 
-def _usage() -> str:
+def _usage(group: str = "") -> str:
+    """The command list; with `group` ("train", "data") only that group's commands."""
     lines = ["usage: drive-r1 COMMAND [ARGS] (COMMAND --help for details)", "", "commands:"]
     for words, (_, _, help_) in COMMANDS.items():
-        lines.append(f"  {' '.join(words):<16} {help_}")
+        if not group or words[0] == group:
+            lines.append(f"  {' '.join(words):<16} {help_}")
     return "\n".join(lines)
 
 
@@ -48,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
             rest = argv[n:]
             break
     else:
+        if argv[0] in {w[0] for w in COMMANDS if len(w) > 1} and (len(argv) == 1 or argv[1] in ("-h", "--help")):
+            print(_usage(argv[0]))  # `drive-r1 train --help`: the group's commands
+            return 0
         print(f"drive-r1: error: unknown command {' '.join(argv[:2])!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     fn = getattr(importlib.import_module(module), func)

@@ -175,8 +175,8 @@ def to_toml(cfg: Any) -> str:
             return "true" if v else "false"
         if isinstance(v, (int, float)):
             return repr(v)
-        if isinstance(v, str):
-            return json.dumps(v)
+        if isinstance(v, str):  # TOML's basic string: JSON's escapes, but no surrogate pairs (a path's emoji)
+            return json.dumps(v, ensure_ascii=False)
         if isinstance(v, (list, tuple)):
             return "[" + ", ".join(val(x) for x in v) + "]"
         raise TypeError(type(v))

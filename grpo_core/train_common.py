@@ -246,9 +246,16 @@ def start_run(
     run = Run(env, cfg, guard=SkipGuard(cfg.max_consecutive_skips))
     latest = ckpt.latest_checkpoint(cfg.out_dir) if (cfg.out_dir and cfg.resume) else None
     if latest is not None:
-        doc = ckpt.load_checkpoint(env, latest, model, optimizer, scheduler, ref_model)
-        run.step, run.cursor = int(doc["step"]), int(doc["data_cursor"])
-        run.guard.consecutive, run.guard.total = doc["guard"]["consecutive"], doc["guard"]["total"]
+        try:
+            doc = ckpt.load_checkpoint(env, latest, model, optimizer, scheduler, ref_model)
+            run.step, run.cursor = int(doc["step"]), int(doc["data_cursor"])
+            run.guard.consecutive, run.guard.total = doc["guard"]["consecutive"], doc["guard"]["total"]
+        except (AttributeError, KeyError, TypeError, ValueError, OSError) as e:
+            if str(e).startswith(str(latest)):  # load_checkpoint named the file already
+                raise
+            what = f"missing key {e}" if isinstance(e, KeyError) else str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ValueError(f"{latest}: not a checkpoint this run can resume ({what}); delete it to resume from the "
+                             "one before, or set train.resume = false") from None
         print0(f"resumed from {latest} at step {run.step}", env=env)
         changed = config_changes(doc.get("config", {}), cfg)
         if changed:

@@ -208,8 +208,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="drive-r1 score", description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, help="planning-sample JSONL (the GT)")
     ap.add_argument("--predictions", required=True, help="JSONL of {id, text} or {id, trajectory}")
-    ap.add_argument("--protocol", choices=PROTOCOLS, default="stp3")
-    ap.add_argument("--collision", choices=COLLISION_MODES, default="grid")
+    ap.add_argument("--protocol", choices=PROTOCOLS, default="stp3",
+                    help="L2 / collision protocol: stp3 (cumulative, the paper's; default) or uniad (per step)")
+    ap.add_argument("--collision", choices=COLLISION_MODES, default="grid",
+                    help="collision check: grid (ST-P3's 0.5 m occupancy raster; default) or polygon (exact boxes)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
     args = ap.parse_args(argv)
     samples = read_samples(args.data)

@@ -12,6 +12,7 @@ The exact definitions, constants and sources are in rewards/README.md.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, fields
 from typing import Any, Sequence
@@ -238,6 +239,10 @@ class RewardConfig:
             raise ValueError(f"reward config: distance {self.distance!r} is not one of {list(DISTANCES)}")
         if self.repetition_ngram < 1:
             raise ValueError(f"reward config: repetition_ngram must be >= 1, got {self.repetition_ngram}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name.startswith("w_") and not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"reward config: {f.name} must be a finite number, got {v}")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RewardConfig:

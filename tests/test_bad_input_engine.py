@@ -105,7 +105,7 @@ def test_a_broken_weights_file_is_named(world, tmp_path, capsys, damage):
 @pytest.mark.parametrize("config, needle", [
     ("[]", "not a JSON object"),
     ("{\"architecture\": \"DriveR1VLM\"}", "missing key 'lm'"),
-    (None, "not a valid checkpoint config"),  # the saved config with a string where a layer count goes
+    (None, "num_hidden_layers is 'four'"),  # the saved config with a string where a layer count goes
 ])
 def test_a_broken_config_json_is_named(world, tmp_path, capsys, config, needle):
     d = _copy_model(world, tmp_path / "m")
@@ -169,3 +169,104 @@ def test_a_saved_model_is_as_readable_as_the_umask_says(world, tmp_path):
     assert stat.S_IMODE(d.stat().st_mode) == 0o750
     for name in ("config.json", "model.safetensors", "tokenizer.json"):
         assert stat.S_IMODE((d / name).stat().st_mode) == 0o640, name
+
+
+def test_eval_qa_never_writes_over_its_data(world, tmp_path, capsys):
+    data = tmp_path / "val.jsonl"
+    shutil.copy(world / "val.jsonl", data)
+    (tmp_path / "images").symlink_to(world / "images")
+    before = data.read_bytes()
+    one_line_error(capsys, ["eval-qa", "--model", str(world / "init" / "model"), "--data", str(data),
+                            "--out", str(data)], "--out", "is the --data file")
+    assert data.read_bytes() == before
+
+
+def test_a_run_never_saves_over_the_model_it_starts_from(world, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(world / "init", run)
+    before = (run / "model" / "model.safetensors").read_bytes()
+    argv = sft(world, run, "--set", f"model.init={run / 'model'}", "--set", "train.steps=1")
+    one_line_error(capsys, argv, "config key 'out'", "over model.init")
+    assert (run / "model" / "model.safetensors").read_bytes() == before
+
+
+def test_a_run_config_with_any_unicode_path_reads_back():
+    """A path holding an emoji is written as itself, not as JSON's surrogate pair, which TOML refuses."""
+    import tomllib
+
+    from drive_r1.config import to_toml
+    from drive_r1.recipes.sft import SFTRecipe
+
+    recipe = SFTRecipe(out="runs/dä tä \U0001f697/run")
+    assert tomllib.loads(to_toml(recipe))["out"] == "runs/dä tä \U0001f697/run"
+
+
+def test_a_models_run_config_that_is_not_toml_is_named(world, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(world / "init", run)
+    (run / "config.toml").write_text('out = "\\ud83d"\n')  # what an older writer left for an emoji path
+    one_line_error(capsys, ["eval", "--model", str(run / "model"), "--data", str(world / "val.jsonl")],
+                   str(run / "config.toml"), "not valid TOML")
+
+
+def _step_seven(text):
+    doc = json.loads(text)
+    doc["step"] = "seven"
+    return json.dumps(doc)
+
+
+@pytest.mark.parametrize("name, damage, needle", [
+    ("state.json", lambda text: "[1, 2]", "not a checkpoint this run can resume"),
+    ("state.json", _step_seven, "not a checkpoint this run can resume"),
+    ("rng_rank0.json", lambda text: "{}", "missing key 'numpy'"),
+])
+def test_a_resume_from_a_damaged_checkpoint_record_names_it(world, tmp_path, capsys, name, damage, needle):
+    out = tmp_path / "r"
+    assert main(sft(world, out, "--set", "train.steps=1")) == 0
+    ckpt = out / "train" / "checkpoints" / "step-00000001"
+    (ckpt / name).write_text(damage((ckpt / name).read_text()))
+    capsys.readouterr()
+    assert main(sft(world, out, "--set", "train.steps=2")) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("drive-r1: error:") and str(ckpt) in err and needle in err, err
+
+
+@pytest.mark.parametrize("key, value, needle", [
+    ("num_key_value_heads", 0, "num_key_value_heads is 0; a model size must be an integer >= 1"),
+    ("hidden_size", -256, "hidden_size is -256"),
+    ("num_attention_heads", 3, "not a multiple"),
+    ("rope_theta", float("nan"), "lm.rope_theta is nan, not a finite number"),
+])
+def test_a_config_json_with_sizes_no_model_has_is_named(world, tmp_path, capsys, key, value, needle):
+    d = _copy_model(world, tmp_path / "m")
+    f = d / "config.json"
+    raw = json.loads(f.read_text())
+    raw["lm"][key] = value
+    f.write_text(json.dumps(raw))
+    one_line_error(capsys, ["generate", "--model", str(d), "--prompt", "hi"], str(f), needle)
+
+
+def test_a_negative_data_limit_and_a_non_finite_reward_weight_are_named(world, tmp_path, capsys):
+    one_line_error(capsys, sft(world, tmp_path / "o", "--set", "data.limit=-1"), "'limit'", ">= 0")
+    argv = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
+            "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
+            "--set", "rewards.w_trajectory=nan"]
+    one_line_error(capsys, argv, "w_trajectory", "finite")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "g").exists()
+
+
+def test_a_command_group_alone_lists_its_commands(capsys):
+    assert main(["train", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "train sft" in out and "train grpo" in out and "data synth" not in out
+
+
+def test_viz_names_a_sample_whose_image_is_missing(world, tmp_path, capsys):
+    lines = (world / "val.jsonl").read_text().splitlines()
+    bad = json.loads(lines[1])
+    bad["images"][0]["path"] = "images/nope.png"
+    data = tmp_path / "val.jsonl"
+    data.write_text("\n".join([lines[0], json.dumps(bad)]) + "\n")
+    (tmp_path / "images").symlink_to(world / "images")
+    one_line_error(capsys, ["viz", "--data", str(data), "--out", str(tmp_path / "pics")], f"{data}:2", "does not exist")
+    assert not (tmp_path / "pics").exists()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import sys
@@ -54,7 +55,11 @@ def read_config(path: Path) -> tuple[VLMConfig, str]:
     except (TypeError, AttributeError, KeyError, IndexError) as e:
         what = f"missing key {e}" if isinstance(e, KeyError) else str(e)
         raise ValueError(f"{path}: not a valid checkpoint config ({what})") from None
+    except ValueError as e:  # a config class's own check (heads that do not divide, a size it does not support)
+        msg = str(e).removeprefix("config.json: ")
+        raise ValueError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
     return cfg, prefix
+
 
 
 def _check_types(cfg: Any, where: str) -> None:
@@ -76,8 +81,11 @@ def _check_types(cfg: Any, where: str) -> None:
             ok = isinstance(value, type(default))
         else:
             ok = True
+        name = f"{where + '.' if where else ''}{f.name}"
         if not ok:
-            raise TypeError(f"{where + '.' if where else ''}{f.name} is {value!r}, not a {type(default).__name__}")
+            raise TypeError(f"{name} is {value!r}, not a {type(default).__name__}")
+        if isinstance(default, float) and not math.isfinite(value):
+            raise TypeError(f"{name} is {value!r}, not a finite number")
 
 
 def _config_from(raw: dict, path: Path) -> tuple[VLMConfig, str]:

@@ -24,14 +24,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-tiles", type=int, default=0,
                    help="ViT tiles each --image may use (InternVL's chat max_num, e.g. 12); 0 = the model's own "
                         "rule: its max_tiles shared by the prompt's images, as in training")
-    p.add_argument("--max-new-tokens", type=int, default=128)
+    p.add_argument("--max-new-tokens", type=int, default=128, help="tokens to generate at most, >= 1 (default 128)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--greedy", action="store_true", help="argmax decoding")
-    mode.add_argument("--temperature", type=float, default=0.9)
-    p.add_argument("--top-p", type=float, default=1.0)
-    p.add_argument("--top-k", type=int, default=0)
+    mode.add_argument("--temperature", type=float, default=0.9, help="sampling temperature, finite and > 0 (default 0.9)")
+    p.add_argument("--top-p", type=float, default=1.0, help="nucleus sampling, in (0, 1]; 1 = off (default)")
+    p.add_argument("--top-k", type=int, default=0, help="top-k sampling, >= 0; 0 = off (default)")
     p.add_argument("--stop", action="append", default=[], help="extra stop string (repeatable), e.g. </trajectory>")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="sampling seed, in [0, 2**63 - 1] (default 0)")
     return p
 
 

@@ -14,6 +14,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from .qwen2 import check_sizes
+
 
 @dataclass
 class InternViTConfig:
@@ -27,6 +29,8 @@ class InternViTConfig:
     initializer_factor: float = 1.0  # layer-scale init; InternVL uses 1.0 (0.1 in its ViT-6B)
 
     def __post_init__(self) -> None:
+        check_sizes(self, ("image_size", "patch_size", "hidden_size", "num_hidden_layers", "num_attention_heads",
+                           "intermediate_size"))
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.hidden_size % self.num_attention_heads:

@@ -13,12 +13,21 @@ Rows may have different lengths: the caller passes per-row `positions` and a boo
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
+
+
+def check_sizes(cfg: Any, names: Sequence[str]) -> None:
+    """A ValueError naming the first of a config's size fields that is not an integer >= 1 (checked before any
+    size is divided by another)."""
+    for name in names:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} is {v!r}; a model size must be an integer >= 1")
 
 
 @dataclass
@@ -39,6 +48,8 @@ class Qwen2Config:
     tie_word_embeddings: bool = False
 
     def __post_init__(self) -> None:
+        check_sizes(self, ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
+                           "num_key_value_heads", "max_position_embeddings"))
         if self.head_dim == 0:
             self.head_dim = self.hidden_size // self.num_attention_heads
         if self.num_attention_heads % self.num_key_value_heads:

@@ -70,6 +70,10 @@ class DataSection:
     val: str = ""  # planning samples JSONL to evaluate on (stage 0's val accuracy; GRPO's train.eval_every check)
     limit: int = 0  # use only the first N samples of `train` (0 = all)
 
+    def validate(self) -> None:
+        if self.limit < 0:
+            raise ValueError(f"config key 'limit' must be >= 0 (0 = all), got {self.limit}")
+
 
 @dataclass
 class DrivePrompt(VLMPrompt):
@@ -399,6 +403,14 @@ def model_and_samples(model_dir: str | Path, data: str | Path, limit: int = 0) -
         raise FileNotFoundError(f"{model_dir}: no such model directory")
     samples = read_samples(data, check_images=True)
     return samples[:limit] if limit else samples
+
+
+def check_out_keeps_init(out: str, init: str) -> None:
+    """A ConfigError naming 'out' when the run would save its model (OUT/model) over `init`, the checkpoint it
+    starts from: a run never destroys its own input."""
+    if init and Path(init).exists() and (Path(out) / "model").resolve() == Path(init).resolve():
+        raise ConfigError(f"config key 'out': {out} would save the trained model over model.init {init}, the "
+                          "model it starts from; choose another out")
 
 
 def require(value: str, key: str) -> str:

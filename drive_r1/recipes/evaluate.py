@@ -48,7 +48,10 @@ def run_cot_setting(model_dir: str | Path) -> bool | None:
     not say (no config.toml beside the model, or one without `target` / `cot`)."""
     cfg = Path(model_dir).parent / "config.toml"
     if cfg.is_file():
-        recipe = tomllib.loads(cfg.read_text())
+        try:
+            recipe = tomllib.loads(cfg.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{cfg}: the model's run config is not valid TOML ({e})") from None
         if "target" in recipe:
             return recipe["target"] != "none"
         if "cot" in recipe:
@@ -258,11 +261,14 @@ def main(argv: list[str]) -> int:
     g.add_argument("--both", action="store_true", help="evaluate with and without images; report the gap")
     ap.add_argument("--image-mode", choices=[m for m in IMAGE_MODES if m != "real"], default="blank",
                     help="how images are removed: blank images (default) or no image tokens")
-    ap.add_argument("--protocol", choices=["stp3", "uniad"], default="stp3")
-    ap.add_argument("--collision", choices=["grid", "polygon"], default="grid")
+    ap.add_argument("--protocol", choices=["stp3", "uniad"], default="stp3",
+                    help="L2 / collision protocol: stp3 (cumulative, the paper's; default) or uniad (per step)")
+    ap.add_argument("--collision", choices=["grid", "polygon"], default="grid",
+                    help="collision check: grid (ST-P3's 0.5 m occupancy raster; default) or polygon (exact boxes)")
     ap.add_argument("--out", help="directory for predictions_*.jsonl and scores.json")
-    ap.add_argument("--batch-size", type=positive_int, default=32)
-    ap.add_argument("--max-new-tokens", type=positive_int, default=256)
+    ap.add_argument("--batch-size", type=positive_int, default=32, help="prompts per generation batch, >= 1 (default 32)")
+    ap.add_argument("--max-new-tokens", type=positive_int, default=256,
+                    help="answer tokens at most, >= 1; an answer cut off is a parse failure (default 256)")
     ap.add_argument("--limit", type=non_negative_int, default=0, help="evaluate only the first N samples (0 = all)")
     ap.add_argument("--bf16", action="store_true", help="generate under bfloat16 autocast")
     ap.add_argument("--numbers", choices=NUMBER_MODES, default="argmax",

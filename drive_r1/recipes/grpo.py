@@ -27,6 +27,7 @@ from drive_r1.recipes.common import (
     ImageStore,
     ModelSection,
     build_or_load,
+    check_out_keeps_init,
     decode_completions,
     finish_run,
     parse_recipe_args,
@@ -214,6 +215,7 @@ def fit_context(recipe: GRPORecipe, prompts: list[DrivePrompt], model, say: bool
 
 def run(recipe: GRPORecipe) -> list[dict]:
     require(recipe.out, "out")
+    check_out_keeps_init(recipe.out, recipe.model.init)
     if not recipe.model.init:
         raise ConfigError("config key 'model.init' must name the SFT checkpoint GRPO starts from")
     recipe.rewards.require_think = recipe.cot and recipe.rewards.require_think

@@ -23,6 +23,7 @@ from collections import Counter, defaultdict
 import torch
 from tqdm import tqdm
 
+from data.schema import same_file
 from drive_r1.recipes.common import (
     DrivePrompt,
     ImageStore,
@@ -120,6 +121,8 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     if args.out:
         check_out_file(args.out)
+        if same_file(args.out, args.data):
+            raise ValueError(f"--out {args.out}: is the --data file (the input is never overwritten)")
     samples = model_and_samples(args.model, args.data, args.limit)
     if not any(s.qa for s in samples):
         raise ValueError(f"{args.data}: no QA pairs in its {'first ' * bool(args.limit)}{len(samples)} samples "

@@ -29,6 +29,7 @@ from drive_r1.recipes.common import (
     ImageStore,
     ModelSection,
     build_or_load,
+    check_out_keeps_init,
     check_text_format,
     completion_ids,
     finish_run,
@@ -195,6 +196,7 @@ def fit_length(recipe: SFTRecipe, examples: list[tuple], model, say: bool = True
 
 def run(recipe: SFTRecipe) -> list[dict]:
     require(recipe.out, "out")
+    check_out_keeps_init(recipe.out, recipe.model.init)
     samples = read_samples(require(recipe.data.train, "data.train"), check_images=True)
     if recipe.data.limit:
         samples = samples[: recipe.data.limit]
