@@ -61,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ValueError, KeyError, OSError) as e:
         # ValueError covers data.DataError and config errors; OSError covers missing/unreadable files.
         msg = str(e) if not isinstance(e, KeyError) else f"missing key {e}"
+        if isinstance(e, OSError) and e.filename is not None and e.strerror:  # "PATH: Not a directory", no errno
+            msg = f"{e.filename}: {e.strerror}" + (f" (and {e.filename2})" if e.filename2 is not None else "")
         first = (msg.strip() or type(e).__name__).splitlines()[0]
         print(f"drive-r1: error: {first}", file=sys.stderr)
         return 2

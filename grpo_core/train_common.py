@@ -256,7 +256,8 @@ def start_run(
             what = f"missing key {e}" if isinstance(e, KeyError) else str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ValueError(f"{latest}: not a checkpoint this run can resume ({what}); delete it to resume from the "
                              "one before, or set train.resume = false") from None
-        print0(f"resumed from {latest} at step {run.step}", env=env)
+        print0(f"resumed from {latest} at step {run.step}" + (f"; train.steps is {cfg.steps}, so nothing is left to "
+               "train" if run.step >= cfg.steps else ""), env=env)
         changed = config_changes(doc.get("config", {}), cfg)
         if changed:
             print0(f"warning: config differs from the checkpoint's in {changed}; continuing with the new values", env=env)

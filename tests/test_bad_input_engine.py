@@ -270,3 +270,18 @@ def test_viz_names_a_sample_whose_image_is_missing(world, tmp_path, capsys):
     (tmp_path / "images").symlink_to(world / "images")
     one_line_error(capsys, ["viz", "--data", str(data), "--out", str(tmp_path / "pics")], f"{data}:2", "does not exist")
     assert not (tmp_path / "pics").exists()
+
+
+def test_an_os_error_is_one_line_naming_the_path_without_errno(world, tmp_path, capsys):
+    (tmp_path / "afile").write_text("")
+    line = one_line_error(capsys, ["data", "synth", "--out", str(tmp_path / "afile" / "syn"), "--train", "2",
+                                   "--val", "1", "--no-progress"], str(tmp_path / "afile"))
+    assert "[Errno" not in line, line
+
+
+def test_a_resume_past_the_last_step_says_nothing_is_left(world, tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(sft(world, out, "--set", "train.steps=2")) == 0
+    capsys.readouterr()
+    assert main(sft(world, out, "--set", "train.steps=1")) == 0
+    assert "train.steps is 1, so nothing is left to train" in capsys.readouterr().out
