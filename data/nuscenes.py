@@ -505,6 +505,9 @@ def main(argv: list[str]) -> int:
     scenes = split_scenes(db, args.version, args.split, args.scenes)
     conv = Converter(db, out, CAMERAS if args.all_cameras else ("CAM_FRONT",), not args.skip_image_check)
     samples = [s for scene in scenes for s in conv.scene_samples(scene)]
+    if not samples:  # nothing is written: an empty dataset would only fail later, in a command that reads it
+        src = f"--scenes {args.scenes}" if args.scenes else f"the {args.version} {args.split} split"
+        raise DataError(f"{args.dataroot}: no key frames in the {len(scenes)} scenes of {src}, so no planning samples")
     write_jsonl(jsonl, samples)
     meta = {"source": "nuscenes", "version": args.version, "split": args.split, "scenes": len(scenes),
             "scenes_file": args.scenes, "cameras": list(conv.cameras), **conv.stats}

@@ -338,3 +338,13 @@ def test_agent_size_must_be_positive(tmp_path, capsys, size):
     assert str(e.value) == expect
     pred = _preds(tmp_path, [{"id": "a", "trajectory": GT}])
     assert _fails(capsys, ["score", "--data", data, "--predictions", pred]) == f"drive-r1: error: {expect}"
+
+
+def test_nuscenes_with_no_scenes_writes_nothing_and_says_so(tmp_path, capsys):
+    root = build(tmp_path / "nusc")
+    (root / VERSION / "scene.json").write_text("[]")
+    out = tmp_path / "out"
+    line = _fails(capsys, ["data", "nuscenes", "--dataroot", root, "--version", VERSION, "--split", "train",
+                           "--out", out])
+    assert str(root) in line and "no key frames in the 0 scenes" in line, line
+    assert not (out / "train.jsonl").exists()
