@@ -285,3 +285,19 @@ def test_a_resume_past_the_last_step_says_nothing_is_left(world, tmp_path, capsy
     capsys.readouterr()
     assert main(sft(world, out, "--set", "train.steps=1")) == 0
     assert "train.steps is 1, so nothing is left to train" in capsys.readouterr().out
+
+
+def test_a_resume_with_other_recipe_settings_names_them(world, tmp_path, capsys):
+    """Only [train] keys are the engine's to compare; a changed data.limit is the recipe's, and the run says so when
+    it resumes. The record then holds the settings the newer checkpoints are trained with."""
+    out = tmp_path / "r"
+    assert main(sft(world, out, "--set", "train.steps=1")) == 0
+    assert (out / "train" / "recipe.toml").is_file()
+    capsys.readouterr()
+    assert main(sft(world, out, "--set", "train.steps=2", "--set", "data.limit=6")) == 0
+    said = capsys.readouterr().out
+    assert "resumes with other settings" in said and "['data.limit']" in said, said
+    assert main(sft(world, out, "--set", "train.steps=3", "--set", "data.limit=6")) == 0
+    assert "resumes with other settings" not in capsys.readouterr().out
+    assert main(sft(world, out, "--set", "train.steps=4")) == 0
+    assert "['data.limit']" in capsys.readouterr().out

@@ -19,9 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+import tomllib
 import torch
 
-from data.schema import PlanningSample, read_samples
+from data.schema import PlanningSample, atomic_write_text, read_samples
 from data.text import (
     MAX_WAYPOINT_DECIMALS,
     SYSTEM_PROMPT,
@@ -30,6 +31,7 @@ from data.text import (
     format_user_prompt,
 )
 from drive_r1.config import ConfigError, load_config, to_toml
+from grpo_core.checkpoint import latest_checkpoint
 from grpo_core.policy import Completions
 from vlm import VLM, Tokenizer, VLMPrompt, encode_prompt, load_pretrained, preset, save_pretrained
 from vlm.grammar import TokenGrammar, trajectory_grammar
@@ -358,6 +360,40 @@ def finish_run(env, model: VLM, tok: Tokenizer, out: str | Path, resolved_toml: 
         save_run_model(model, tok, out, resolved_toml, state)
     barrier(env, "save")
     shutdown()
+
+
+RECIPE_RECORD = "recipe.toml"  # in train.out_dir: the recipe a run's checkpoints were trained with
+
+
+def note_recipe(recipe, given_out_dir: str, env) -> None:
+    """Rank 0 records the run's recipe beside its checkpoints (`train.out_dir/recipe.toml`). When the run resumes
+    from a checkpoint and its recipe outside `[train]` (which the engine compares itself) differs from the recorded
+    one, one warning on stdout names the keys: the checkpoint's weights and data position go on, whatever a
+    changed `model.init`, `data.train` or `target` now says."""
+    if not env.is_main:
+        return
+    out_dir = Path(recipe.train.out_dir)
+    record, now = out_dir / RECIPE_RECORD, resolved_toml(recipe, given_out_dir)
+    if recipe.train.resume and record.is_file() and latest_checkpoint(out_dir) is not None:
+        try:
+            before = _flat(tomllib.loads(record.read_text(encoding="utf-8")))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError):
+            before = {}
+        after = _flat(tomllib.loads(now))
+        changed = sorted(k for k in set(before) | set(after)
+                         if not k.startswith("train.") and before.get(k) != after.get(k))
+        if changed:
+            print(f"warning: {out_dir} resumes with other settings than its checkpoints were trained with, in "
+                  f"{changed}; the checkpoint's weights and data position go on", flush=True)
+    atomic_write_text(record, now)
+
+
+def _flat(table: dict, prefix: str = "") -> dict:
+    """{"a.b": value} for every leaf of a nested TOML table."""
+    out = {}
+    for k, v in table.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
 
 
 def resolved_toml(recipe, given_out_dir: str) -> str:

@@ -30,6 +30,7 @@ from drive_r1.recipes.common import (
     check_out_keeps_init,
     decode_completions,
     finish_run,
+    note_recipe,
     parse_recipe_args,
     plan_prompt,
     rank_zero,
@@ -232,6 +233,7 @@ def run(recipe: GRPORecipe) -> list[dict]:
                           env.is_main)
     given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
     recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
+    note_recipe(recipe, given_out_dir, env)
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
     reward_fn = make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode)
     kl_weight_fn = None

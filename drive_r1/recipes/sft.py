@@ -33,6 +33,7 @@ from drive_r1.recipes.common import (
     check_text_format,
     completion_ids,
     finish_run,
+    note_recipe,
     parse_recipe_args,
     plan_prompt,
     qa_answer_text,
@@ -211,6 +212,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
     model.to(env.device)
     given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
     recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
+    note_recipe(recipe, given_out_dir, env)
     if recipe.stage == "vision":
         if model.cfg.max_tiles > 1:
             raise ConfigError(f"config key 'model.max_tiles': stage 'vision' reads one tile an image, the model has "
