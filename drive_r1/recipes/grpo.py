@@ -233,7 +233,6 @@ def run(recipe: GRPORecipe) -> list[dict]:
                           env.is_main)
     given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
     recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
-    note_recipe(recipe, given_out_dir, env)
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
     reward_fn = make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode)
     kl_weight_fn = None
@@ -251,6 +250,7 @@ def run(recipe: GRPORecipe) -> list[dict]:
     if recipe.train.eval_every:
         val = read_samples(require(recipe.data.val, "data.val"), check_images=True)
         eval_fn = make_eval_fn(tok, val[: recipe.eval_limit] if recipe.eval_limit else val, recipe, env)
+    note_recipe(recipe, given_out_dir, env)  # every check passed: the run writes from here on
     history = grpo_train(model, prompts, reward_fn, recipe.train, env, grammar=grammar, kl_weight_fn=kl_weight_fn,
                          eval_fn=eval_fn)
     finish_run(env, model, tok, recipe.out, resolved_toml(recipe, given_out_dir))

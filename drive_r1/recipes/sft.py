@@ -212,7 +212,6 @@ def run(recipe: SFTRecipe) -> list[dict]:
     model.to(env.device)
     given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
     recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
-    note_recipe(recipe, given_out_dir, env)
     if recipe.stage == "vision":
         if model.cfg.max_tiles > 1:
             raise ConfigError(f"config key 'model.max_tiles': stage 'vision' reads one tile an image, the model has "
@@ -221,6 +220,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
         if not tasks.questions:
             raise ConfigError(f"{recipe.data.train}: no QA question with a small answer set for stage 'vision'")
         images = ImageStore.for_model(model)
+        note_recipe(recipe, given_out_dir, env)  # every check passed: the run writes from here on
         history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance)
     else:
         examples = fit_length(recipe, build_examples(recipe, samples, tok, model, env.is_main), model,
@@ -228,6 +228,7 @@ def run(recipe: SFTRecipe) -> list[dict]:
         numbers = None
         if recipe.train.number_loss:  # the waypoints only: the CoT's numbers are labels (grpo_core/numbers.py)
             numbers = NumberTokens.from_vocab(lambda i: tok.decode([i]), tok.vocab_size, tok.token_id(TRAJ_OPEN))
+        note_recipe(recipe, given_out_dir, env)  # every check passed: the run writes from here on
         history = sft_train(model, examples, recipe.train, env, pad_id=tok.pad_id, numbers=numbers)
     finish_run(env, model, tok, recipe.out, resolved_toml(recipe, given_out_dir))
     return history
