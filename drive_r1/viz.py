@@ -169,7 +169,7 @@ def main(argv: list[str]) -> int:
     if args.n < 0:
         raise ValueError(f"--n must be >= 0 (got {args.n})")
     out = Path(args.out)
-    samples = read_samples(args.data, check_images=True)  # an empty file is refused there, an empty predictions file in the next line
+    samples = read_samples(args.data, check_images=True)  # an empty file is refused, so is empty PRED
     preds = dict(read_predictions(args.predictions)) if args.predictions else {}
     if args.predictions:  # `score`'s rule: every prediction id names a sample of --data
         check_ids(match_predictions(samples, preds)[1], len(preds), args.predictions, args.data)

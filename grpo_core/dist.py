@@ -63,7 +63,8 @@ def pick_device(requested: str, local_rank: int) -> torch.device:
         return torch.device("cuda", local_rank)
     if requested == "npu":
         if not _npu_available():
-            raise ValueError("config key 'train.device': 'npu' requested but torch_npu is not importable or sees no NPU")
+            raise ValueError("config key 'train.device': 'npu' requested but torch_npu is not importable or "
+                             "sees no NPU")
         torch.npu.set_device(local_rank)
         return torch.device("npu", local_rank)
     if requested == "cpu":

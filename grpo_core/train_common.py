@@ -253,7 +253,10 @@ def start_run(
         except (AttributeError, KeyError, TypeError, ValueError, OSError) as e:
             if str(e).startswith(str(latest)):  # load_checkpoint named the file already
                 raise
-            what = f"missing key {e}" if isinstance(e, KeyError) else str(e).splitlines()[0] if str(e) else type(e).__name__
+            if isinstance(e, KeyError):
+                what = f"missing key {e}"
+            else:
+                what = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ValueError(f"{latest}: not a checkpoint this run can resume ({what}); delete it to resume from the "
                              "one before, or set train.resume = false") from None
         print0(f"resumed from {latest} at step {run.step}" + (f"; train.steps is {cfg.steps}, so nothing is left to "

@@ -27,7 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-new-tokens", type=int, default=128, help="tokens to generate at most, >= 1 (default 128)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--greedy", action="store_true", help="argmax decoding")
-    mode.add_argument("--temperature", type=float, default=0.9, help="sampling temperature, finite and > 0 (default 0.9)")
+    mode.add_argument("--temperature", type=float, default=0.9,
+                      help="sampling temperature, finite and > 0 (default 0.9)")
     p.add_argument("--top-p", type=float, default=1.0, help="nucleus sampling, in (0, 1]; 1 = off (default)")
     p.add_argument("--top-k", type=int, default=0, help="top-k sampling, >= 0; 0 = off (default)")
     p.add_argument("--stop", action="append", default=[], help="extra stop string (repeatable), e.g. </trajectory>")

@@ -266,7 +266,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--collision", choices=["grid", "polygon"], default="grid",
                     help="collision check: grid (ST-P3's 0.5 m occupancy raster; default) or polygon (exact boxes)")
     ap.add_argument("--out", help="directory for predictions_*.jsonl and scores.json")
-    ap.add_argument("--batch-size", type=positive_int, default=32, help="prompts per generation batch, >= 1 (default 32)")
+    ap.add_argument("--batch-size", type=positive_int, default=32,
+                    help="prompts per generation batch, >= 1 (default 32)")
     ap.add_argument("--max-new-tokens", type=positive_int, default=256,
                     help="answer tokens at most, >= 1; an answer cut off is a parse failure (default 256)")
     ap.add_argument("--limit", type=non_negative_int, default=0, help="evaluate only the first N samples (0 = all)")

@@ -107,7 +107,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", required=True, help="output JSONL with cot_mode set per sample")
     ap.add_argument("--quantile", type=quantile_arg, default=0.5,
                     help="scenes whose no-CoT error is above this quantile get long CoT (default 0.5)")
-    ap.add_argument("--batch-size", type=positive_int, default=48, help="prompts per generation batch, >= 1 (default 48)")
+    ap.add_argument("--batch-size", type=positive_int, default=48,
+                    help="prompts per generation batch, >= 1 (default 48)")
     ap.add_argument("--limit", type=non_negative_int, default=0,
                     help="use only the first N training samples (0 = all)")
     ap.add_argument("--bf16", action="store_true", help="generate under bfloat16 autocast")
