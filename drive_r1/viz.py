@@ -86,8 +86,18 @@ def draw_sample(sample, pred: str | list | None, path: Path) -> None:
 
 
 def _rows(path: str | Path) -> list[dict]:
-    """The JSON objects with a 'step' key of a metrics JSONL; a bad line raises naming FILE:LINE."""
-    rows = [r for _, r in iter_jsonl(path) if isinstance(r, dict) and "step" in r]
+    """The JSON objects with a 'step' key of a metrics JSONL. A bad line, a 'step' that is not a whole number or a
+    value that is not a number (null is allowed: nothing drawn there) raises naming FILE:LINE and the key."""
+    rows = []
+    for where, r in iter_jsonl(path):
+        if not (isinstance(r, dict) and "step" in r):
+            continue
+        if not (isinstance(r["step"], int) and not isinstance(r["step"], bool)):
+            raise ValueError(f"{where}: 'step' is {r['step']!r}, not a whole number")
+        for k, v in r.items():
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise ValueError(f"{where}: {k!r} is {v!r}, not a number")
+        rows.append(r)
     if not rows:
         raise ValueError(f"{path}: no metric rows with a 'step' key")
     return rows

@@ -237,6 +237,30 @@ def test_viz_truncated_metrics_names_file_and_line_and_writes_nothing(world, tmp
     assert not (tmp_path / "v").exists()
 
 
+@pytest.mark.parametrize("row, needle", [
+    ('{"step": "3", "reward/total_mean": 1.0}', "'step' is '3', not a whole number"),
+    ('{"step": 3.5, "reward/total_mean": 1.0}', "'step' is 3.5, not a whole number"),
+    ('{"step": 5, "reward/total_mean": "high"}', "'reward/total_mean' is 'high', not a number"),
+    ('{"step": 5, "train/kl": true}', "'train/kl' is True, not a number"),
+])
+def test_viz_metrics_value_of_the_wrong_type_names_line_and_key(world, tmp_path, capsys, row, needle):
+    """A metrics row whose step or value is not a number is named with its line before anything is drawn (it used
+    to reach matplotlib as a traceback); null and NaN stay allowed as gaps in a curve."""
+    metrics = _good_metrics(tmp_path / "m")
+    metrics.write_text(metrics.read_text() + row + "\n")
+    one_line_error(_viz(world, tmp_path / "v", "--n", "1", "--metrics", str(metrics)), capsys, f"{metrics}:5: {needle}")
+    assert not (tmp_path / "v").exists()
+
+
+def test_viz_metrics_null_and_nan_are_gaps_not_errors(tmp_path):
+    from drive_r1.viz import read_curves
+
+    metrics = _good_metrics(tmp_path / "m")
+    metrics.write_text(metrics.read_text() + '{"step": 5, "reward/total_mean": null, "train/kl": NaN}\n')
+    rows, evals, _ = read_curves(metrics)
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5] and rows[-1]["reward/total_mean"] is None and not evals
+
+
 # ---- generate ----
 
 @pytest.mark.parametrize("flag, value, needle", [

@@ -255,6 +255,70 @@ def test_a_negative_data_limit_and_a_non_finite_reward_weight_are_named(world, t
     assert not (tmp_path / "o").exists() and not (tmp_path / "g").exists()
 
 
+@pytest.mark.parametrize("key, value, needle", [
+    ("cv_plan_prompt", "no", "cv_plan_prompt is 'no', not a bool"),  # bool("no") used to read as true
+    ("max_tiles", 2.5, "max_tiles is 2.5, not a int"),
+    ("waypoint_decimals", "2", "waypoint_decimals is '2', not a int"),
+])
+def test_a_config_json_value_of_the_wrong_type_is_named_not_coerced(world, tmp_path, capsys, key, value, needle):
+    d = _copy_model(world, tmp_path / "m")
+    f = d / "config.json"
+    raw = json.loads(f.read_text())
+    raw[key] = value
+    f.write_text(json.dumps(raw))
+    one_line_error(capsys, ["generate", "--model", str(d), "--prompt", "hi"], str(f), needle)
+
+
+def _grpo(world, out, *settings):
+    argv = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={out}",
+            "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}"]
+    return argv + [a for kv in settings for a in ("--set", kv)]
+
+
+def test_grpo_with_every_reward_off_or_weighted_zero_is_refused(world, tmp_path, capsys):
+    """All advantages would be 0: a run that trains nothing and exits 0, as it used to."""
+    off = [f"rewards.{c}=false" for c in ("trajectory", "format", "repetition", "meta_action")]
+    one_line_error(capsys, _grpo(world, tmp_path / "g", *off), "[rewards]", "learn nothing")
+    zero = [f"rewards.w_{c}=0" for c in ("trajectory", "format", "repetition", "meta_action")]
+    one_line_error(capsys, _grpo(world, tmp_path / "g", *zero), "[rewards]", "learn nothing")
+    assert not (tmp_path / "g").exists()
+    # one reward left on is a run (the check is not "all the paper's four")
+    from drive_r1.config import load_config
+    from drive_r1.recipes.grpo import GRPORecipe
+    recipe = load_config(GRPORecipe, "configs/micro/grpo.toml", off[1:])
+    assert any(recipe.rewards.weights().values())
+
+
+def test_grpo_stop_token_ids_outside_the_vocabulary_are_named(world, tmp_path, capsys):
+    one_line_error(capsys, _grpo(world, tmp_path / "g", "train.stop_token_ids=[3, 99999]"),
+                   "'train.stop_token_ids'", "[99999]", "0 to 511")
+    assert not (tmp_path / "g" / "model").exists()
+
+
+def test_an_eval_that_dies_midway_leaves_the_last_runs_files_as_they_were(world, tmp_path, monkeypatch):
+    """Predictions and scores are written together at the end; an eval killed in its second variant used to leave
+    new image predictions beside the old scores.json."""
+    from drive_r1.recipes import evaluate as ev
+
+    out = tmp_path / "e"
+    argv = ["eval", "--model", str(world / "init" / "model"), "--data", str(world / "val.jsonl"), "--both",
+            "--out", str(out), "--max-new-tokens", "4", "--limit", "1"]
+    assert main(argv) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) == {"predictions_image.jsonl", "predictions_no_image.jsonl", "scores.json"}
+    real = ev.generate_predictions
+
+    def dies_on_no_image(*args, **kwargs):
+        if args[4] != "real":
+            raise KeyboardInterrupt
+        preds = real(*args, **kwargs)
+        return [{**p, "text": p["text"] + " (the new run)"} for p in preds]
+
+    monkeypatch.setattr(ev, "generate_predictions", dies_on_no_image)
+    assert main(argv) == 130  # Ctrl-C in the second variant, after the first one's new predictions
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def test_a_command_group_alone_lists_its_commands(capsys):
     assert main(["train", "--help"]) == 0
     out = capsys.readouterr().out

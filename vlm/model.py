@@ -93,6 +93,7 @@ class VLMConfig:
         arch = d.get("lm_architecture", Qwen2Config.architecture)
         if arch not in LM_CLASSES:
             raise ValueError(f"config.json: lm_architecture {arch!r} is not one of {sorted(LM_CLASSES)}")
+        # Values are taken as written: vlm.checkpoint.read_config names one of the wrong type ("no" is not a bool).
         try:
             return cls(
                 lm=LM_CLASSES[arch][0](**d["lm"]),
@@ -101,13 +102,13 @@ class VLMConfig:
                 img_context_token_id=d.get("img_context_token_id", -1),
                 pad_token_id=d.get("pad_token_id", 0),
                 stop_token_ids=tuple(d.get("stop_token_ids", ())),
-                waypoint_decimals=int(d.get("waypoint_decimals", 2)),
-                cv_plan_prompt=bool(d.get("cv_plan_prompt", False)),
+                waypoint_decimals=d.get("waypoint_decimals", 2),
+                cv_plan_prompt=d.get("cv_plan_prompt", False),
                 chat_template=d.get("chat_template", "chatml"),
-                jump_token_id=int(d.get("jump_token_id", -1)),
-                jump_position=int(d.get("jump_position", -1)),
-                max_tiles=int(d.get("max_tiles", 1)),
-                use_thumbnail=bool(d.get("use_thumbnail", True)),
+                jump_token_id=d.get("jump_token_id", -1),
+                jump_position=d.get("jump_position", -1),
+                max_tiles=d.get("max_tiles", 1),
+                use_thumbnail=d.get("use_thumbnail", True),
             )
         except TypeError as e:  # an unknown field name inside lm / vision
             raise ValueError(f"config.json: {e}") from None

@@ -186,7 +186,7 @@ def evaluate(
                          "config.toml trains without CoT)")
     env = init_distributed("auto")
     model, tok = load_pretrained(model_dir, device=env.device)
-    results = {}
+    results, written = {}, {}
     for variant in variants:
         t0 = time.perf_counter()
         mode = "real" if variant == "image" else image_mode
@@ -198,11 +198,12 @@ def evaluate(
         if reasoning is not None:
             results[variant]["reasoning"] = reasoning
         results[variant]["seconds"] = time.perf_counter() - t0
-        if out and env.is_main:
-            write_jsonl(Path(out) / f"predictions_{variant}.jsonl", preds)
+        written[variant] = preds
     if len(results) == 2:
         results["gap"] = grounding_gap(results["image"], results["no_image"])
-    if out and env.is_main:
+    if out and env.is_main:  # all at the end: an eval killed midway leaves the last run's files as they were
+        for variant, preds in written.items():
+            write_jsonl(Path(out) / f"predictions_{variant}.jsonl", preds)
         write_json(Path(out) / "scores.json", results)
     barrier(env, "eval end")  # no rank tears the process group down while another still uses it
     shutdown()

@@ -220,6 +220,9 @@ def run(recipe: GRPORecipe) -> list[dict]:
     if not recipe.model.init:
         raise ConfigError("config key 'model.init' must name the SFT checkpoint GRPO starts from")
     recipe.rewards.require_think = recipe.cot and recipe.rewards.require_think
+    if not any(recipe.rewards.weights().values()):
+        raise ConfigError("config keys under [rewards]: every reward is switched off or weighted 0, so every "
+                          "advantage would be 0 and GRPO would learn nothing")
     samples = read_samples(require(recipe.data.train, "data.train"), check_images=True)
     if recipe.data.limit:
         samples = samples[: recipe.data.limit]
@@ -228,6 +231,10 @@ def run(recipe: GRPORecipe) -> list[dict]:
     model.to(env.device)
     if not recipe.train.stop_token_ids:
         recipe.train.stop_token_ids = stop_token_ids(tok)
+    vocab = model.cfg.lm.vocab_size
+    outside = [i for i in recipe.train.stop_token_ids if not 0 <= i < vocab]
+    if outside:
+        raise ConfigError(f"config key 'train.stop_token_ids': {outside} not in this model's vocabulary (0 to {vocab - 1})")
     images = ImageStore.for_model(model)
     prompts = fit_context(recipe, [plan_prompt(s, tok, model, images, cot=recipe.cot) for s in samples], model,
                           env.is_main)
