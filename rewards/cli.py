@@ -1,7 +1,7 @@
 """`drive-r1 score`: L2, collision and mean rewards of a predictions file against a planning-sample JSONL.
 
     drive-r1 score --data VAL.jsonl --predictions PRED.jsonl [--protocol stp3|uniad] [--collision grid|polygon]
-                   [--json]
+                   [--json] [--against BASE.jsonl [--resamples N] [--seed S]]
 
 PRED.jsonl has one object per line: {"id": ..., "text": "<raw model output>"} or {"id": ..., "trajectory": [[x, y]
 x 6]}. Every sample in VAL is scored: one without a (parseable) prediction counts as a failure. A prediction id
@@ -20,6 +20,7 @@ from typing import Any, Iterable, Mapping, Sequence, Union
 
 import numpy as np
 
+from data.args import non_negative_int, positive_int
 from data.schema import N_FUTURE, PlanningSample, is_finite_number, iter_jsonl, read_samples
 
 from .metrics import COLLISION_MODES, PROTOCOLS, planning_metrics
@@ -139,6 +140,30 @@ def _points_prediction(sid: str, p: Prediction) -> Parsed:
     return Parsed(None, pts, "ok")
 
 
+def parse_aligned(
+    samples: Sequence[PlanningSample], predictions: Mapping[str, Prediction] | Iterable[tuple[str, Prediction]]
+) -> tuple[list[Parsed], bool]:
+    """(one Parsed per sample: its prediction parsed (text) or checked (points), status "missing" where none;
+    whether every prediction is text)."""
+    aligned, _ = match_predictions(samples, predictions)
+    parsed = [Parsed(None, None, "missing") if p is None else parse_output(p) if isinstance(p, str)
+              else _points_prediction(s.id, p) for s, p in zip(samples, aligned)]
+    return parsed, all(p is None or isinstance(p, str) for p in aligned)
+
+
+def sample_rewards(
+    parsed: Sequence[Parsed], samples: Sequence[PlanningSample], all_text: bool,
+    reward_config: RewardConfig | None = None,
+) -> dict[str, np.ndarray]:
+    """{component: [B]} and "total" when every prediction is text; only "trajectory" when any is a point list,
+    which has no text to score."""
+    if all_text:
+        total, comps = compute_rewards(parsed, samples, reward_config)
+        return {**comps, "total": total}
+    cfg = reward_config or RewardConfig()
+    return {"trajectory": trajectory_reward(parsed, samples, cfg.distance)}
+
+
 def score_predictions(
     samples: Sequence[PlanningSample],
     predictions: Mapping[str, Prediction] | Iterable[tuple[str, Prediction]],
@@ -152,27 +177,11 @@ def score_predictions(
     out of L2 and collision (every per-step denominator) and score 0 trajectory reward. `rewards` holds every
     reward component and `total` when all predictions are text, only `trajectory` when any is a point list.
     """
-    aligned, _ = match_predictions(samples, predictions)
-    parsed: list[Parsed] = []
-    all_text = True
-    for s, p in zip(samples, aligned):
-        if p is None:
-            parsed.append(Parsed(None, None, "missing"))
-        elif isinstance(p, str):
-            parsed.append(parse_output(p))
-        else:
-            all_text = False
-            parsed.append(_points_prediction(s.id, p))
+    parsed, all_text = parse_aligned(samples, predictions)
     pts, ok = points_array(parsed)
     m = planning_metrics(pts, ok, samples, protocol, collision)
-    if all_text:
-        total, comps = compute_rewards(parsed, samples, reward_config)
-        rewards = {k: float(v.mean()) if len(v) else 0.0 for k, v in comps.items()}
-        rewards["total"] = float(total.mean()) if len(total) else 0.0
-    else:
-        cfg = reward_config or RewardConfig()
-        tr = trajectory_reward(parsed, samples, cfg.distance)
-        rewards = {"trajectory": float(tr.mean()) if len(tr) else 0.0}
+    per_sample = sample_rewards(parsed, samples, all_text, reward_config)
+    rewards = {k: float(v.mean()) if len(v) else 0.0 for k, v in per_sample.items()}
     return {
         "protocol": protocol,
         "n": len(samples),
@@ -208,20 +217,51 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="drive-r1 score", description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, help="planning-sample JSONL (the GT)")
     ap.add_argument("--predictions", required=True, help="JSONL of {id, text} or {id, trajectory}")
+    ap.add_argument("--against", metavar="A.jsonl",
+                    help="a second predictions file of the same samples (the baseline): print both, the difference "
+                         "and its 95%% paired-bootstrap interval (rewards/compare.py)")
+    ap.add_argument("--resamples", type=positive_int, default=None,
+                    help="with --against: bootstrap resamples, >= 1 (default 2000)")
+    ap.add_argument("--seed", type=non_negative_int, default=0, help="with --against: the resampling seed (default 0)")
     ap.add_argument("--protocol", choices=PROTOCOLS, default="stp3",
                     help="L2 / collision protocol: stp3 (cumulative, the paper's; default) or uniad (per step)")
     ap.add_argument("--collision", choices=COLLISION_MODES, default="grid",
                     help="collision check: grid (ST-P3's 0.5 m occupancy raster; default) or polygon (exact boxes)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
     args = ap.parse_args(argv)
+    if args.resamples is not None and not args.against:
+        ap.error("--resamples goes with --against")
     samples = read_samples(args.data)
     preds = read_predictions(args.predictions)
     _, rep = match_predictions(samples, preds)
     check_ids(rep, len(preds), args.predictions, args.data)
+    if args.against:
+        return _compare(args, samples, preds, rep)
     result = score_predictions(samples, preds, args.protocol, args.collision)
     print(rep.line(), file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps(result, allow_nan=False))
     else:
         print(markdown_table(result, args.collision))
+    return 0
+
+
+def _compare(args: argparse.Namespace, samples: list[PlanningSample], preds: list, rep: IdReport) -> int:
+    from .compare import RESAMPLES, compare, comparison_table, sample_scores  # compare reads this module
+
+    base = read_predictions(args.against)
+    _, base_rep = match_predictions(samples, base)
+    check_ids(base_rep, len(base), args.against, args.data)
+    a = sample_scores(samples, base, args.protocol, args.collision)
+    b = sample_scores(samples, preds, args.protocol, args.collision)
+    result = compare(a, b, args.protocol, args.resamples or RESAMPLES, args.seed)
+    out = sys.stderr if args.json else sys.stdout
+    print(f"predictions {args.predictions}: {rep.line()}", file=out)
+    print(f"against {args.against}: {base_rep.line()}", file=out)
+    if args.json:
+        print(json.dumps(result, allow_nan=False))
+    else:
+        print(comparison_table(result))
+        print(f"\n{len(samples)} samples, {args.protocol} ({args.collision}); the interval is over the draw of "
+              "samples only, not over training runs")
     return 0

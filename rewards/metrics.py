@@ -141,16 +141,24 @@ def polygon_collisions(traj: np.ndarray, boxes: np.ndarray, present: np.ndarray)
     return hit
 
 
+def horizon_values(per_step: np.ndarray, protocol: str) -> dict[str, np.ndarray]:
+    """per_step [R, 6] (nan where no sample counted) -> {1s, 2s, 3s, avg: [R]}: under stp3 the mean of the counted
+    steps up to the horizon, under uniad the horizon's own step; nan where none counted, and avg nan unless all
+    three are finite. R rows at once (a bootstrap's resamples)."""
+    out: dict[str, np.ndarray] = {}
+    for name, k in HORIZONS:
+        vals = per_step[:, :k] if protocol == "stp3" else per_step[:, k - 1 : k]  # [R, k] or [R, 1]
+        finite = np.isfinite(vals)
+        n = finite.sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[name] = np.where(n > 0, np.where(finite, vals, 0.0).sum(1) / n, np.nan)
+    out["avg"] = np.mean([out[n] for n, _ in HORIZONS], axis=0)  # nan if any is
+    return out
+
+
 def _reduce(per_step: np.ndarray, protocol: str) -> dict[str, float | None]:
     """per_step [6] (nan where no sample counted) -> {1s, 2s, 3s, avg}; None where nothing was counted."""
-    out: dict[str, float | None] = {}
-    for name, k in HORIZONS:
-        vals = per_step[:k] if protocol == "stp3" else per_step[k - 1 : k]
-        vals = vals[np.isfinite(vals)]
-        out[name] = float(vals.mean()) if len(vals) else None
-    cols = [out[n] for n, _ in HORIZONS]
-    out["avg"] = float(np.mean(cols)) if all(v is not None for v in cols) else None
-    return out
+    return {k: float(v[0]) if np.isfinite(v[0]) else None for k, v in horizon_values(per_step[None], protocol).items()}
 
 
 def step_collisions(pred: np.ndarray, samples: Sequence[PlanningSample], protocol: str = "stp3",
@@ -166,6 +174,25 @@ def step_collisions(pred: np.ndarray, samples: Sequence[PlanningSample], protoco
     return collide(pred, boxes, present) & ~collide(gt, boxes, present)
 
 
+def sample_steps(
+    pred: np.ndarray,
+    pred_ok: np.ndarray,
+    samples: Sequence[PlanningSample],
+    protocol: str = "stp3",
+    collision: str = "grid",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What `planning_metrics` averages, per sample and step: (l2 [B, 6] m, col [B, 6] bool, counted [B, 6] bool).
+    A step counts where its GT is valid and the sample's prediction parsed; l2 and col are 0 / False elsewhere."""
+    pred = np.asarray(pred, dtype=np.float64).reshape(len(samples), N_FUTURE, 2)
+    pred_ok = np.asarray(pred_ok, dtype=bool).reshape(len(samples))
+    gt, mask = gt_arrays(samples)
+    counted = mask & pred_ok[:, None]  # [B, 6]
+    pred = np.where(pred_ok[:, None, None], pred, gt)  # failed rows are never counted; keep them finite
+    l2 = np.hypot(*(pred - gt).transpose(2, 0, 1))  # [B, 6]
+    col = step_collisions(pred, samples, protocol, collision, gt)
+    return l2 * counted, col & counted, counted
+
+
 def planning_metrics(
     pred: np.ndarray,
     pred_ok: np.ndarray,
@@ -178,22 +205,16 @@ def planning_metrics(
     -> {"l2": {1s, 2s, 3s, avg} m, "collision": {...} %, "l2_per_step": [6], "collision_per_step": [6],
         "counted_per_step": [6] ints, "failures": int}
     """
-    pred = np.asarray(pred, dtype=np.float64).reshape(len(samples), N_FUTURE, 2)
-    pred_ok = np.asarray(pred_ok, dtype=bool).reshape(len(samples))
-    gt, mask = gt_arrays(samples)
-    counted = mask & pred_ok[:, None]  # [B, 6]
-    pred = np.where(pred_ok[:, None, None], pred, gt)  # failed rows are never counted; keep them finite
-    l2 = np.hypot(*(pred - gt).transpose(2, 0, 1))  # [B, 6]
-    col = step_collisions(pred, samples, protocol, collision, gt)
+    l2, col, counted = sample_steps(pred, pred_ok, samples, protocol, collision)
     n_t = counted.sum(0)  # [6]
     with np.errstate(invalid="ignore", divide="ignore"):
-        l2_t = np.where(n_t > 0, (l2 * counted).sum(0) / n_t, np.nan)
-        col_t = np.where(n_t > 0, 100.0 * (col & counted).sum(0) / n_t, np.nan)
+        l2_t = np.where(n_t > 0, l2.sum(0) / n_t, np.nan)
+        col_t = np.where(n_t > 0, 100.0 * col.sum(0) / n_t, np.nan)
     return {
         "l2": _reduce(l2_t, protocol),
         "collision": _reduce(col_t, protocol),
         "l2_per_step": [None if not np.isfinite(v) else float(v) for v in l2_t],
         "collision_per_step": [None if not np.isfinite(v) else float(v) for v in col_t],
         "counted_per_step": [int(v) for v in n_t],
-        "failures": int((~pred_ok).sum()),
+        "failures": int((~np.asarray(pred_ok, dtype=bool)).sum()),
     }

@@ -7,7 +7,6 @@ prompts (the VLM reads their `input_ids` and `pixel_values`).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -488,29 +487,6 @@ __all__ = [
 
 
 # ---- command-line checks the recipes share: before a model loads ---------------------------------------
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    value = _int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
-
-
-def non_negative_int(text: str) -> int:
-    """argparse type: an integer >= 0 (for --limit, 0 = all)."""
-    value = _int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or a positive integer, got {value}")
-    return value
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
 
 
 def _writable(directory: Path) -> str | None:

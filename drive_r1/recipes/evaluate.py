@@ -19,6 +19,7 @@ import tomllib
 import torch
 from tqdm import tqdm
 
+from data.args import non_negative_int, positive_int
 from data.cot import parse_decision
 from data.schema import PlanningSample, write_jsonl
 from data.text import TRAJ_OPEN, format_target
@@ -28,9 +29,7 @@ from drive_r1.recipes.common import (
     check_out_dir,
     decode_completions,
     model_and_samples,
-    non_negative_int,
     plan_prompt,
-    positive_int,
     rank_zero,
     stop_token_ids,
     tokenizer_grammar,

@@ -19,13 +19,12 @@ from typing import Sequence
 
 import numpy as np
 
+from data.args import non_negative_int, positive_int
 from data.schema import PlanningSample, relocate, same_file, write_jsonl
 from data.text import THINK_OPEN
 from drive_r1.recipes.common import (
     check_out_file,
     model_and_samples,
-    non_negative_int,
-    positive_int,
     write_json,
 )
 from drive_r1.recipes.evaluate import generate_predictions, run_cot_setting

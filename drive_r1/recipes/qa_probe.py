@@ -23,6 +23,7 @@ from collections import Counter, defaultdict
 import torch
 from tqdm import tqdm
 
+from data.args import non_negative_int
 from data.schema import same_file
 from drive_r1.recipes.common import (
     DrivePrompt,
@@ -31,7 +32,6 @@ from drive_r1.recipes.common import (
     completion_ids,
     decode_completions,
     model_and_samples,
-    non_negative_int,
     qa_answer_text,
     qa_messages,
     split_qa_answers,
