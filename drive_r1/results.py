@@ -13,7 +13,9 @@ from pathlib import Path
 
 from data.baselines import FIT_SETS, constant_velocity, linear_fit_plans
 from data.schema import read_samples
-from rewards.cli import score_predictions
+from rewards import RewardConfig
+from rewards.cli import read_predictions, score_predictions
+from rewards.compare import contrast, sample_scores
 
 ROWS = (
     ("history-only (no-CoT, images removed)", "nocot", "no_image"),
@@ -83,6 +85,58 @@ def held_out_lines(path: Path) -> list[str]:
     return lines
 
 
+# (what, [(coefficient, (model, variant) or "cv"), ...]): each a contrast of predictions on the same val samples
+_GAP = {m: [(1.0, (m, "no_image")), (-1.0, (m, "image"))] for m in ("nocot", "grpo")}
+DIFFERENCES = (
+    ("GRPO minus its fast-and-slow start", [(1.0, ("grpo", "image")), (-1.0, ("cot_mix", "image"))]),
+    ("no-CoT SFT: no-image minus image (its grounding gap)", _GAP["nocot"]),
+    ("Drive-R1: no-image minus image (its grounding gap)", _GAP["grpo"]),
+    ("Drive-R1's grounding gap minus no-CoT's", _GAP["grpo"] + [(-c, k) for c, k in _GAP["nocot"]]),
+    ("Drive-R1 minus constant velocity", [(1.0, ("grpo", "image")), (-1.0, "cv")]),
+)
+
+
+def _interval(r: dict | None, digits: int) -> str:
+    if r is None or r["value"] is None or r["lo"] is None:
+        return "–"
+    star = " *" if r["lo"] > 0 or r["hi"] < 0 else ""
+    return f"{r['value']:+.{digits}f} ({r['lo']:+.{digits}f} to {r['hi']:+.{digits}f}){star}"
+
+
+def difference_lines(runs: Path, samples: list) -> list[str]:
+    """The table's differences that the issue's claims rest on, each with a 95 % paired-bootstrap interval over the
+    val samples (`rewards.compare.contrast`): GRPO against its start, the two grounding gaps and their difference,
+    Drive-R1 against constant velocity. A difference whose predictions are missing is left out."""
+    cache: dict = {}
+
+    def scores(key):
+        if key not in cache:
+            if key == "cv":
+                cache[key] = sample_scores(samples, {s.id: constant_velocity(s) for s in samples})
+            else:
+                model, variant = key
+                path = runs / "eval" / model / f"predictions_{variant}.jsonl"
+                cfg = RewardConfig(require_think=model != "nocot")  # as eval scores it
+                cache[key] = sample_scores(samples, read_predictions(path), reward_config=cfg) if path.is_file() \
+                    else None
+        return cache[key]
+
+    rows = []
+    for name, terms in DIFFERENCES:
+        files = [(c, scores(k)) for c, k in terms]
+        if any(s is None for _, s in files):
+            continue
+        r = contrast(files)
+        rows.append(f"| {name} | {_interval(r['l2_avg'], 2)} | {_interval(r['collision_avg'], 2)} | "
+                    f"{_interval(r.get('reward_total'), 3)} |")
+    if not rows:
+        return []
+    return ["", f"Differences on the same {len(samples)} val samples, with 95 % intervals from a paired bootstrap "
+                "over them (`drive-r1 score --against`; * the interval excludes 0). They cover the draw of scenes, "
+                "not that of the training run.", "",
+            "| difference | L2 Avg (m) | Col Avg (%) | reward (T+F+R+M) |", "|---|---|---|---|", *rows]
+
+
 def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = None, train: Path | None = None) -> str:
     samples = read_samples(val)
     if limit:
@@ -99,6 +153,7 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
         scores = json.loads(path.read_text())
         other = scores.get("no_image") if variant == "image" else None
         lines.append(_row(name, scores[variant], other))
+    lines += difference_lines(runs, samples)
     if train is not None and train.is_file():
         lines += fit_table(read_samples(train), samples)
     lines += held_out_lines(runs / "grpo" / "train" / "eval.jsonl")

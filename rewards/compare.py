@@ -78,31 +78,48 @@ def metric_values(s: SampleScores, weights: np.ndarray, protocol: str = "stp3") 
     return out
 
 
+def contrast(
+    terms: Sequence[tuple[float, SampleScores]], protocol: str = "stp3", resamples: int = RESAMPLES, seed: int = 0,
+    level: float = LEVEL,
+) -> dict[str, dict[str, float | None]]:
+    """sum_i c_i * metric(S_i) over files scored on the same samples, for every metric all of them have:
+    {metric: {value, lo, hi}}, the `level` percentile interval from one paired bootstrap (every file reweighted by
+    the same resample). B − A is [(-1, A), (1, B)]; a difference of two grounding gaps is four terms."""
+    n = len(terms[0][1].counted) if terms else 0
+    if n == 0 or any(len(s.counted) != n for _, s in terms):
+        raise ValueError(f"contrast: {[len(s.counted) for _, s in terms]} samples; every file must score the same "
+                         "non-empty set of samples")
+    if resamples < 1 or not 0.0 < level < 1.0:
+        raise ValueError(f"contrast: resamples must be >= 1 and level in (0, 1), got {resamples}, {level}")
+    counts = resample_counts(n, resamples, seed)
+    point = [metric_values(s, np.ones((1, n)), protocol) for _, s in terms]
+    draws = [metric_values(s, counts, protocol) for _, s in terms]
+    tail = 100.0 * (1.0 - level) / 2.0
+    out: dict[str, dict[str, float | None]] = {}
+    for k in (k for k in point[0] if all(k in p for p in point)):
+        value = sum(c * p[k][0] for (c, _), p in zip(terms, point))
+        d = sum(c * dr[k] for (c, _), dr in zip(terms, draws))  # [R]
+        d = d[np.isfinite(d)]
+        lo, hi = np.percentile(d, [tail, 100.0 - tail]) if len(d) else (np.nan, np.nan)
+        out[k] = {"value": _num(value), "lo": _num(lo), "hi": _num(hi)}
+    return out
+
+
 def compare(
     a: SampleScores, b: SampleScores, protocol: str = "stp3", resamples: int = RESAMPLES, seed: int = 0,
     level: float = LEVEL,
 ) -> dict[str, dict[str, float | None]]:
     """{metric: {against, predictions, diff, lo, hi}}: A's and B's value, B − A, and the paired bootstrap's
     `level` percentile interval for B − A (None where a value is undefined). Metrics are those both files have."""
-    n = len(a.counted)
-    if len(b.counted) != n or n == 0:
-        raise ValueError(f"compare: {n} and {len(b.counted)} samples; both files must score the same samples")
-    if resamples < 1 or not 0.0 < level < 1.0:
-        raise ValueError(f"compare: resamples must be >= 1 and level in (0, 1), got {resamples}, {level}")
-    ones = np.ones((1, n))
-    counts = resample_counts(n, resamples, seed)
-    point_a, point_b = metric_values(a, ones, protocol), metric_values(b, ones, protocol)
-    draw_a, draw_b = metric_values(a, counts, protocol), metric_values(b, counts, protocol)
-    tail = 100.0 * (1.0 - level) / 2.0
-    out: dict[str, dict[str, float | None]] = {}
-    for k in (k for k in point_a if k in point_b):
-        d = draw_b[k] - draw_a[k]  # [R]
-        d = d[np.isfinite(d)]
-        lo, hi = np.percentile(d, [tail, 100.0 - tail]) if len(d) else (np.nan, np.nan)
-        vals = {"against": point_a[k][0], "predictions": point_b[k][0], "diff": point_b[k][0] - point_a[k][0],
-                "lo": lo, "hi": hi}
-        out[k] = {name: float(v) if np.isfinite(v) else None for name, v in vals.items()}
-    return out
+    d = contrast([(-1.0, a), (1.0, b)], protocol, resamples, seed, level)
+    ones = np.ones((1, len(a.counted)))
+    va, vb = metric_values(a, ones, protocol), metric_values(b, ones, protocol)
+    return {k: {"against": _num(va[k][0]), "predictions": _num(vb[k][0]), "diff": r["value"], "lo": r["lo"],
+                "hi": r["hi"]} for k, r in d.items()}
+
+
+def _num(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
 
 
 def _cell(v: float | None, digits: int, sign: bool = False) -> str:

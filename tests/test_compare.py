@@ -15,7 +15,7 @@ from data.schema import write_jsonl
 from data.text import format_trajectory
 from drive_r1.cli import main as drive_r1
 from rewards.cli import score_predictions
-from rewards.compare import compare, metric_values, resample_counts, sample_scores
+from rewards.compare import compare, contrast, metric_values, resample_counts, sample_scores
 
 GT = [(2.0 * (t + 1), 0.0) for t in range(6)]
 
@@ -47,6 +47,20 @@ def test_a_shift_on_every_sample_is_the_difference_and_the_whole_interval():
     assert r["reward_trajectory"]["diff"] == pytest.approx(t - 1.0)
     assert r["reward_total"]["diff"] == pytest.approx(t - 1.0)
     assert r["reward_trajectory"]["lo"] == pytest.approx(t - 1.0) and r["reward_format"]["diff"] == 0.0
+
+
+def test_a_difference_of_two_gaps_by_hand():
+    """Four files: model 1 errs 0.2 m with its images and 1.0 m without, model 2 0.5 and 0.6 on every sample, so
+    the gaps are 0.8 and 0.1 and their difference 0.7 in every resample. The same contrast of independent draws per
+    file would not collapse to a point: the resample weights are shared."""
+    samples = _samples(7)
+    s = {k: sample_scores(samples, {x.id: _shift(GT, v) for x in samples})
+         for k, v in (("m1_img", 0.2), ("m1_blank", 1.0), ("m2_img", 0.5), ("m2_blank", 0.6))}
+    r = contrast([(1.0, s["m1_blank"]), (-1.0, s["m1_img"]), (-1.0, s["m2_blank"]), (1.0, s["m2_img"])],
+                 resamples=300)["l2_avg"]
+    assert r == pytest.approx({"value": 0.7, "lo": 0.7, "hi": 0.7})
+    with pytest.raises(ValueError, match="same non-empty set"):
+        contrast([(1.0, s["m1_img"]), (-1.0, sample_scores(samples[:3], {x.id: GT for x in samples[:3]}))])
 
 
 def test_identical_files_differ_by_nothing():

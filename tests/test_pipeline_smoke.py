@@ -63,6 +63,9 @@ def test_every_artefact_exists(demo_run):
         assert r["n"] == 8 and 0.0 <= r["decision"] <= r["cue"] <= 1.0
     results = (runs / "results.md").read_text()
     assert "constant velocity" in results and "fast-and-slow + GRPO" in results
+    diffs = [line for line in results.splitlines() if line.startswith(("| GRPO minus", "| no-CoT SFT: no-image",
+                                                                         "| Drive-R1"))]
+    assert len(diffs) == 4 and all("(" in line and " to " in line for line in diffs), diffs  # each with its interval
     fits = [line for line in results.splitlines() if line.startswith(("| history, ego state", "| ... + "))]
     assert len(fits) == 3 and all(math.isfinite(float(line.split(" | ")[4])) for line in fits)  # L2 Avg column
     assert (runs / "pictures" / "grpo_curves.png").stat().st_size > 1000
