@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -65,7 +66,10 @@ def test_every_artefact_exists(demo_run):
     assert "constant velocity" in results and "fast-and-slow + GRPO" in results
     diffs = [line for line in results.splitlines() if line.startswith(("| GRPO minus", "| no-CoT SFT: no-image",
                                                                          "| Drive-R1"))]
-    assert len(diffs) == 4 and all("(" in line and " to " in line for line in diffs), diffs  # each with its interval
+    cell = re.compile(r"^(–|[+-]\d+\.\d+ \([+-]\d+\.\d+ to [+-]\d+\.\d+\)( \*)?)$")  # a value and its interval
+    cells = [c.strip() for line in diffs for c in line.strip("|").split("|")[1:]]
+    assert len(diffs) == 5 and len(cells) == 15 and all(cell.match(c) for c in cells), diffs
+    assert any(c != "–" for c in cells), diffs  # micro models parse few plans, but their rewards are differences
     fits = [line for line in results.splitlines() if line.startswith(("| history, ego state", "| ... + "))]
     assert len(fits) == 3 and all(math.isfinite(float(line.split(" | ")[4])) for line in fits)  # L2 Avg column
     assert (runs / "pictures" / "grpo_curves.png").stat().st_size > 1000
