@@ -33,7 +33,9 @@ def run(*args: str, ranks: int = 1) -> str:
     launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"] * (ranks > 1)
     proc = subprocess.run([*(launch or [sys.executable]), "-m", "drive_r1.cli", *args], cwd=REPO, capture_output=True,
                           text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    assert proc.returncode == 0, " ".join(args[:2]) + "\n" + proc.stdout[-1500:] + proc.stderr[-1500:]
+    # the head of stderr too: under torchrun its tail is the launcher's report, and a rank's own error is above it
+    assert proc.returncode == 0, "\n".join([" ".join(args[:2]), proc.stdout[-1500:], proc.stderr[:2500], "[...]",
+                                            proc.stderr[-1500:]])
     return proc.stdout + proc.stderr
 
 
