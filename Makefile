@@ -13,7 +13,7 @@ SET     ?=
 # SET="stage2_from=stage1 quantile=0.8" overrides keys of configs/$(PRESET)/pipeline.toml
 PIPE    := $(PYTHON) -m drive_r1.pipeline --preset $(PRESET) --runs $(RUNS) --nproc $(NPROC) $(foreach s,$(SET),--set $(s))
 
-.PHONY: setup test lint demo data train-sft train-grpo eval bench bench-setup clean
+.PHONY: setup test lint demo data train-sft train-grpo eval eval-fresh bench bench-setup clean
 
 setup: $(STAMP)
 
@@ -57,6 +57,10 @@ eval: setup
 
 demo: setup
 	$(PIPE) demo --fresh
+
+# The trained models on val scenes of another world seed, which no preset setting was chosen on (RUNS/fresh/)
+eval-fresh: setup
+	$(PIPE) eval-fresh
 
 clean:
 	rm -rf runs .pytest_cache

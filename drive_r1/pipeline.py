@@ -3,7 +3,8 @@
 
     python -m drive_r1.pipeline STEP [--preset tiny-vision] [--runs runs/tiny-vision] [--nproc N] [--set key=value ...]
 
-STEP is one of data, train-sft, train-grpo, eval, demo (all of them, then the results table and pictures).
+STEP is one of data, train-sft, train-grpo, eval, demo (all of them, then the results table and pictures), and
+eval-fresh (the trained models on `fresh_val` scenes of another world seed, into RUNS/fresh/; not part of demo).
 Training steps resume from the checkpoints they find under RUNS; `--fresh` deletes RUNS first (`make demo` does).
 Every training and eval step is a `drive-r1` command run as a subprocess (under `torchrun --nproc_per_node N`
 when N > 1) with the preset's TOML config from `configs/PRESET/`, so each step can also be run by hand: the
@@ -61,6 +62,10 @@ class PipelineConfig:
     fsdp: bool = False  # with NPROC >= 2, every SFT and GRPO step after stage 0 shards its model (train.fsdp)
     seed: int = 0  # every training step's train.seed (data order, sampling) and the fresh model's model.init_seed;
     # the world (data.seed) stays, so runs with different seeds are scored on the same val scenes
+    # `eval-fresh` (`make eval-fresh`): the trained models on val scenes of another world seed, which no setting was
+    # chosen on (README, "On 1800 fresh val scenes"), into RUNS/fresh/ (data, eval, results.md)
+    fresh_val: int = 1000  # fresh val scenes
+    fresh_seed: int = -1  # their world seed; -1 = data.seed + 1
 
 
 class Pipeline:
@@ -205,29 +210,49 @@ class Pipeline:
         names = ["nocot", "cot_long", "cot_short", "cot_mix", "grpo"]
         return [n for n in names if self.model(n).is_dir()]
 
-    def eval(self) -> None:
+    def _eval_jobs(self, val: Path, out: Path, limit: int, tag: str = "eval") -> list[tuple[str, list[str]]]:
+        """One `drive-r1 eval --both` per trained model on `val`, into out/<model>/ (and eval-qa on stage-1)."""
         jobs = []
         for name in self.models():
-            jobs.append((f"eval {name}", ["eval", "--model", str(self.model(name)), "--data",
-                                          str(self.data_dir / "val.jsonl"), "--both", "--out",
-                                          str(self.runs / "eval" / name), "--limit", str(self.cfg.eval_limit),
-                                          "--batch-size", str(self.cfg.eval_batch_size),
-                                          "--max-new-tokens", str(self.cfg.eval_max_new_tokens)]
+            jobs.append((f"{tag} {name}", ["eval", "--model", str(self.model(name)), "--data", str(val), "--both",
+                                           "--out", str(out / name), "--limit", str(limit),
+                                           "--batch-size", str(self.cfg.eval_batch_size),
+                                           "--max-new-tokens", str(self.cfg.eval_max_new_tokens)]
                          + (["--bf16"] if self.cfg.bf16 else [])
                          + (["--constrain-trajectory"] if self.cfg.eval_constrain else [])))
         if self.model("stage1").is_dir():
-            jobs.append(("eval-qa stage1", ["eval-qa", "--model", str(self.model("stage1")), "--data",
-                                            str(self.data_dir / "val.jsonl"), "--out",
-                                            str(self.runs / "eval" / "stage1_qa.json")]))
-        self._run_parallel(jobs)
+            jobs.append((f"{tag}-qa stage1", ["eval-qa", "--model", str(self.model("stage1")), "--data", str(val),
+                                              "--out", str(out / "stage1_qa.json")]))
+        return jobs
+
+    def _write_table(self, root: Path, val: Path, limit: int, timings: dict | None) -> None:
+        from data.schema import atomic_write_text
         from drive_r1.results import results_table
 
-        table = results_table(self.runs, self.data_dir / "val.jsonl", self.cfg.eval_limit, self.timings,
-                              train=self.data_dir / "train.jsonl")
-        from data.schema import atomic_write_text
-
-        atomic_write_text(self.runs / "results.md", table + "\n")
+        table = results_table(root, val, limit, timings, train=self.data_dir / "train.jsonl")
+        atomic_write_text(root / "results.md", table + "\n")
         print("\n" + table)
+
+    def eval(self) -> None:
+        self._run_parallel(self._eval_jobs(self.data_dir / "val.jsonl", self.runs / "eval", self.cfg.eval_limit))
+        self._write_table(self.runs, self.data_dir / "val.jsonl", self.cfg.eval_limit, self.timings)
+
+    def eval_fresh(self) -> None:
+        """The trained models on `fresh_val` val scenes of world seed `fresh_seed` (data.seed + 1 by default): scenes
+        that no preset setting was chosen on, as the 200 of `eval` were. RUNS/fresh/ holds their data, each model's
+        predictions and scores, and results.md, the same table with its paired intervals."""
+        if not self.models():
+            raise SystemExit(f"pipeline: eval-fresh needs trained models in {self.runs}; run make train-sft first")
+        d, fresh = self.cfg.data, self.runs / "fresh"
+        seed = self.cfg.fresh_seed if self.cfg.fresh_seed >= 0 else d.seed + 1
+        if seed == d.seed:
+            raise SystemExit(f"pipeline: fresh_seed = {seed} is data.seed, whose val scenes eval already scores")
+        val = fresh / "data" / "val.jsonl"
+        self._run("fresh data", ["data", "synth", "--out", str(fresh / "data"), "--train", "0", "--val",
+                                 str(self.cfg.fresh_val), "--seed", str(seed), "--image-size", str(d.image_size)],
+                  distributed=False)
+        self._run_parallel(self._eval_jobs(val, fresh / "eval", 0, tag="eval-fresh"))
+        self._write_table(fresh, val, 0, None)
 
     def viz(self) -> None:
         preds = self.runs / "eval" / "grpo" / "predictions_image.jsonl"
@@ -238,7 +263,7 @@ class Pipeline:
         self._run("viz", args, distributed=False)
 
 
-STEPS = ("data", "train-sft", "train-grpo", "eval", "demo")
+STEPS = ("data", "train-sft", "train-grpo", "eval", "demo", "eval-fresh")
 
 
 def fp32_demo_note(step: str, preset: str) -> str | None:
@@ -293,6 +318,8 @@ def main(argv: list[str] | None = None) -> int:
         p.train_grpo()
     if args.step in ("eval", "demo"):
         p.eval()
+    if args.step == "eval-fresh":
+        p.eval_fresh()
     if args.step == "demo":
         p.viz()
         total = time.perf_counter() - t0

@@ -79,6 +79,25 @@ def test_every_artefact_exists(demo_run):
     assert "demo finished" in out
 
 
+def test_eval_fresh_scores_the_models_on_another_world_seed(demo_run):
+    runs = demo_run[0]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "drive_r1.pipeline", "eval-fresh", "--preset", "micro", "--runs",
+                           str(runs), "--set", "fresh_val=5"], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    fresh = runs / "fresh"
+    meta = json.loads((fresh / "data" / "meta.json").read_text())
+    assert meta["seed"] == json.loads((runs / "data" / "meta.json").read_text())["seed"] + 1
+    assert meta["counts"] == {"train": 0, "val": 5}
+    ids = [json.loads(line)["id"] for line in (fresh / "data" / "val.jsonl").read_text().splitlines()]
+    assert ids[0] == f"synth-s{meta['seed']}-val-000000"  # another seed's scenes never share the val's ids
+    for name in MODELS:
+        assert len((fresh / "eval" / name / "predictions_image.jsonl").read_text().splitlines()) == 5
+    results = (fresh / "results.md").read_text()
+    assert results.startswith("ST-P3 protocol, 5 val samples") and "| GRPO minus its fast-and-slow start |" in results
+
+
 @pytest.mark.parametrize("stage", SFT_STAGES)
 def test_sft_losses_finite_and_drop(demo_run, stage):
     rows = _metrics(demo_run[0] / stage / "train" / "metrics.jsonl")

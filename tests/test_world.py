@@ -215,3 +215,12 @@ def test_brake_lights_and_pedestrians_are_drawn():
         assert count(ped.images["BEV"], COLORS["pedestrian"]) >= 6  # BEV draws people over vehicles
         hidden += front < 6  # a bus in the next lane may hide them from the front camera, as in life
     assert checked >= 6 and hidden <= 2
+
+
+def test_another_world_seed_names_its_samples():
+    """Seed 0 keeps its ids (every saved dataset and prediction file); another seed's ids say the seed, so the
+    predictions of one seed's val cannot be scored against another's by a matching id."""
+    zero, one = synth_sample(0, "val", 3, cameras=()), synth_sample(1, "val", 3, cameras=("BEV",))
+    assert zero.sample.id == zero.sample.scene == "synth-val-000003"
+    assert one.sample.id == "synth-s1-val-000003" and one.sample.images[0]["path"] == "images/val/synth-s1-val-000003_BEV.png"
+    assert one.sample.future != zero.sample.future

@@ -31,15 +31,17 @@ class SynthSample:
     world: WorldSample
 
 
-def sample_id(split: str, index: int) -> str:
-    return f"synth-{split}-{index:06d}"
+def sample_id(split: str, index: int, seed: int = 0) -> str:
+    """`synth-val-000007`; another world seed names itself (`synth-s1-val-000007`), so predictions of one seed's
+    scenes never match another's by id."""
+    return f"synth-{split}-{index:06d}" if seed == 0 else f"synth-s{seed}-{split}-{index:06d}"
 
 
 def synth_sample(seed: int, split: str, index: int, cameras: tuple[str, ...] = CAMERAS, image_size: int = 112,
                  kind: str | None = None) -> SynthSample:
     """Sample `index` of `split` for `seed`; independent of how many others are generated."""
     rng = np.random.default_rng([seed, SPLIT_IDS[split], index])
-    sid = sample_id(split, index)
+    sid = sample_id(split, index, seed)
     world = generate(rng, sid, kind)
     s, f = world.sample, world.facts
     s.images = [{"camera": cam, "path": f"images/{split}/{sid}_{cam}.png"} for cam in cameras]
