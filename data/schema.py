@@ -231,11 +231,14 @@ def sample_from_json(obj: Any, where: str, root: str = "") -> PlanningSample:
 
 
 def require_file(path: str | os.PathLike, missing: str = "no such file") -> Path:
-    """`path` as a Path when it is a file; else a DataError naming it: 'PATH: is a directory, not a file', or
-    'PATH: <missing>' (default 'no such file'). Every reader of a user's file goes through this."""
+    """`path` as a Path when it is a regular file; else a DataError naming it: 'PATH: is a directory, not a file',
+    'PATH: not a regular file' (a device such as /dev/null, a pipe, a socket), or 'PATH: <missing>' (default 'no
+    such file'). Every reader of a user's file goes through this."""
     path = Path(path)
     if path.is_dir():
         raise DataError(f"{path}: is a directory, not a file")
+    if path.exists() and not path.is_file():
+        raise DataError(f"{path}: not a regular file (a device, pipe or socket)")
     if not path.is_file():
         raise DataError(f"{path}: {missing}")
     return path

@@ -82,6 +82,11 @@ class Pipeline:
         self.parallel = max(1, self.cfg.parallel)
         if self.cfg.fsdp and nproc < 2:
             raise SystemExit("pipeline: fsdp = true shards over ranks: run with NPROC=2 or more")
+        if self.cfg.fresh_val < 1:
+            raise SystemExit(f"pipeline: fresh_val must be >= 1 scene, got {self.cfg.fresh_val}")
+        if self.cfg.fresh_seed < -1:
+            raise SystemExit(f"pipeline: fresh_seed must be a world seed >= 0, or -1 for data.seed + 1; got "
+                             f"{self.cfg.fresh_seed}")
         self.timings_path = runs / "timings.json"
         self.timings = json.loads(self.timings_path.read_text()) if self.timings_path.is_file() else {}
 

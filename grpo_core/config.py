@@ -136,6 +136,9 @@ class GRPOConfig(TrainConfig):
             _finite(self, name)
         if self.temperature <= 0 or self.epsilon < 0 or self.eps_high < 0 or self.beta < 0:
             raise ValueError("config keys 'temperature' must be > 0 and 'epsilon', 'epsilon_high', 'beta' >= 0")
+        if self.epsilon >= 1:
+            raise ValueError(f"config key 'epsilon' must be < 1 (the lower clip is rho >= 1 - epsilon, so 1 or more "
+                             f"clips nothing), got {self.epsilon}")
         if not 0.0 < self.top_p <= 1.0 or self.top_k < 0:
             raise ValueError(f"config keys 'top_p' must be in (0, 1] and 'top_k' >= 0, got {self.top_p}, {self.top_k}")
         if not self.log_ratio_clamp > 0 or self.adv_eps < 0 or self.ref_sync_every < 0:

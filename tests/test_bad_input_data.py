@@ -107,6 +107,18 @@ def test_a_directory_is_not_a_file_and_a_missing_path_is_no_such_file(tmp_path, 
     assert _fails(capsys, ["score", "--data", data, "--predictions", nope]) == f"drive-r1: error: {nope}: no such file"
 
 
+def test_a_device_or_pipe_is_not_a_regular_file(tmp_path, capsys):
+    """/dev/null exists, so 'no such file' (what it used to say) was wrong; a FIFO would block a second read."""
+    data, pred = _data(tmp_path), _preds(tmp_path, [{"id": "a", "trajectory": GT}])
+    fifo = tmp_path / "pred.fifo"
+    os.mkfifo(fifo)
+    for odd in ("/dev/null", fifo):
+        assert _fails(capsys, ["score", "--data", data, "--predictions", odd]) == \
+            f"drive-r1: error: {odd}: not a regular file (a device, pipe or socket)"
+    assert _fails(capsys, ["score", "--data", "/dev/null", "--predictions", pred]) == \
+        "drive-r1: error: /dev/null: not a regular file (a device, pipe or socket)"
+
+
 @pytest.mark.parametrize("case", ["table_not_utf8", "table_dir", "scenes_dir", "scenes_not_utf8", "can_dir"])
 def test_nuscenes_files_that_are_not_text_files(tmp_path, capsys, case):
     root = build(tmp_path / "nusc")

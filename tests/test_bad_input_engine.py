@@ -67,6 +67,7 @@ def test_an_out_of_range_training_key_is_named_before_anything_runs(world, tmp_p
     ("train.adv_eps=-1", ("'adv_eps'",)),
     ("train.log_ratio_clamp=0", ("'log_ratio_clamp'",)),
     ("train.temperature=inf", ("'temperature'", "finite")),
+    ("train.epsilon=5", ("'epsilon'", "< 1")),  # rho >= 1 - 5 clips nothing: a slip for 0.5
 ])
 def test_an_out_of_range_grpo_key_is_named(world, tmp_path, capsys, setting, needles):
     argv = ["train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",

@@ -156,3 +156,13 @@ def test_the_demo_says_first_when_it_will_run_in_fp32(monkeypatch):
     assert fp32_demo_note("demo", "micro") is None
     monkeypatch.setattr(tc, "bf16_native", lambda device_type: device_type == "cpu")
     assert fp32_demo_note("demo", "tiny-vision") is None
+
+
+@pytest.mark.parametrize("setting, needle", [
+    ("fresh_val=0", "pipeline: fresh_val must be >= 1 scene, got 0"),
+    ("fresh_seed=-2", "pipeline: fresh_seed must be a world seed >= 0, or -1 for data.seed + 1; got -2"),
+])
+def test_an_eval_fresh_key_out_of_range_is_named_before_anything_runs(tmp_path, setting, needle):
+    with pytest.raises(SystemExit) as e:
+        Pipeline("micro", tmp_path / "run", 1, [setting])
+    assert str(e.value) == needle and not (tmp_path / "run").exists()

@@ -118,15 +118,18 @@ ARCHITECTURE = "DriveR1VLM"
 
 
 def preset(name: str, vocab_size: int | None = None, image_size: int | None = None, text_only: bool = False) -> VLMConfig:
-    """Named sizes. `micro`: for tests, a forward well under a second on CPU. `small`: the CPU demo (LM hidden 512,
-    8 layers, vocab 2048 -- the size of the speed anchor in REFERENCE.md section 6)."""
+    """Named sizes. `micro`: for tests, a forward well under a second on CPU. `tiny`: the CPU demo's LM (hidden 256,
+    4 layers). `tiny-deep`: `tiny` with twice the LM layers (8), about twice its training time, for the model-size
+    check (docs/EXPERIMENTS.md). `small`: LM hidden 512, 8 layers, vocab 2048 -- the size of the speed anchor in
+    REFERENCE.md section 6."""
     if name == "micro":
         lm = Qwen2Config(vocab_size=512, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
                          num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=1024)
         vit = InternViTConfig(image_size=56, patch_size=14, hidden_size=32, num_hidden_layers=2,
                               num_attention_heads=2, intermediate_size=64)
-    elif name == "tiny":  # the CPU demo's default: trains in minutes on 2 cores
-        lm = Qwen2Config(vocab_size=1024, hidden_size=256, intermediate_size=704, num_hidden_layers=4,
+    elif name in ("tiny", "tiny-deep"):  # tiny: the CPU demo's default, trains in minutes on 2 cores
+        lm = Qwen2Config(vocab_size=1024, hidden_size=256, intermediate_size=704,
+                         num_hidden_layers=4 if name == "tiny" else 8,
                          num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=2048)
         vit = InternViTConfig(image_size=112, patch_size=14, hidden_size=128, num_hidden_layers=3,
                               num_attention_heads=2, intermediate_size=512)
@@ -136,7 +139,7 @@ def preset(name: str, vocab_size: int | None = None, image_size: int | None = No
         vit = InternViTConfig(image_size=112, patch_size=14, hidden_size=192, num_hidden_layers=4,
                               num_attention_heads=3, intermediate_size=768)
     else:
-        raise ValueError(f"unknown preset {name!r}; choose 'micro', 'tiny' or 'small'")
+        raise ValueError(f"unknown preset {name!r}; choose 'micro', 'tiny', 'tiny-deep' or 'small'")
     if vocab_size is not None:
         lm.vocab_size = vocab_size
     if image_size is not None:

@@ -45,7 +45,7 @@ IMAGE_CACHE_BYTES = 4 << 30  # per process: what ImageStore keeps of the decoded
 @dataclass
 class ModelSection:
     init: str = ""  # checkpoint directory to start from; "" = a fresh random model of `preset`
-    preset: str = "tiny"  # vlm preset of a fresh model: micro | tiny | small
+    preset: str = "tiny"  # vlm preset of a fresh model: micro | tiny | tiny-deep | small
     tokenizer: str = ""  # tokenizer.json for a fresh model; "" = train a byte-level BPE on the training text
     vocab_size: int = 1024  # BPE vocabulary size when a tokenizer is trained
     image_size: int = 0  # ViT input size of a fresh model; 0 = the preset's
