@@ -139,3 +139,48 @@ def test_bad_input_gives_one_line_and_exit_2(hf_dir, tmp_path, capsys):
         assert rc == 2, (argv, stderr)
         lines = stderr.strip().splitlines()
         assert len(lines) == 1 and needle in lines[0], (needle, stderr)
+
+
+@pytest.mark.parametrize("fail_at", [1, 2, 3])  # the rename aside, the rename into place, the deletion of the old
+def test_a_failed_save_leaves_the_old_checkpoint_and_no_stray_directory(tmp_path, monkeypatch, capsys, fail_at):
+    import os
+    import shutil
+
+    import vlm.checkpoint as ckpt
+
+    tok = tiny_tokenizer()
+    cfg = preset("micro", vocab_size=tok.vocab_size)
+    cfg.img_context_token_id, cfg.pad_token_id = tok.img_context_id, tok.pad_id
+    torch.manual_seed(0)
+    save_pretrained(VLM(cfg).init_weights(std=0.1), tok, tmp_path / "ckpt")
+    before = (tmp_path / "ckpt" / "model.safetensors").read_bytes()
+    calls, real_replace, real_rmtree = [], os.replace, shutil.rmtree
+
+    def replace(src, dst):  # counts the directory renames only (files are written by their own atomic renames)
+        if os.path.isdir(src):
+            calls.append((src, dst))
+        if fail_at < 3 and os.path.isdir(src) and len(calls) == fail_at:
+            raise PermissionError(13, "Permission denied", str(src))
+        real_replace(src, dst)
+
+    def rmtree(path, ignore_errors=False):
+        if fail_at == 3 and ".old-" in str(path):
+            return  # as a read-only old directory: nothing removed, errors ignored
+        real_rmtree(path, ignore_errors=ignore_errors)
+
+    monkeypatch.setattr(ckpt.os, "replace", replace)
+    monkeypatch.setattr(ckpt.shutil, "rmtree", rmtree)
+    torch.manual_seed(1)
+    other = VLM(cfg).init_weights(std=0.1)
+    if fail_at < 3:
+        with pytest.raises(PermissionError):
+            save_pretrained(other, tok, tmp_path / "ckpt")
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]  # no .tmp- or .old- directory left
+        assert (tmp_path / "ckpt" / "model.safetensors").read_bytes() == before
+    else:
+        save_pretrained(other, tok, tmp_path / "ckpt")
+        left = sorted(p.name for p in tmp_path.iterdir())
+        assert left[0] == "ckpt" and len(left) == 2 and left[1].startswith("ckpt.old-")
+        assert (tmp_path / "ckpt" / "model.safetensors").read_bytes() != before
+        assert f"the previous checkpoint could not be deleted and is left at {tmp_path / left[1]}" in \
+            capsys.readouterr().err

@@ -253,6 +253,30 @@ def load_pretrained(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
     return model, tok
 
 
+def _swap_in(tmp: Path, d: Path) -> None:
+    """Rename the finished directory `tmp` to `d`. A `d` already there is first renamed aside, and only deleted
+    once `tmp` is in its place: if a rename fails (a read-only directory, a full disk), `d` is left as it was and
+    nothing stays behind but `tmp`, which the caller removes."""
+    if not d.exists():
+        os.replace(tmp, d)
+        return
+    old = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".old-"))
+    try:
+        os.replace(d, old / d.name)
+    except OSError:
+        old.rmdir()
+        raise
+    try:
+        os.replace(tmp, d)
+    except OSError:
+        os.replace(old / d.name, d)
+        old.rmdir()
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+    if old.exists():
+        print(f"{d}: saved; the previous checkpoint could not be deleted and is left at {old}", file=sys.stderr)
+
+
 def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike, state: dict | None = None) -> None:
     """Write config.json, model.safetensors, tokenizer.json and tokenizer_config.json into a temp dir, then rename
     it into place. `state` (default: model.state_dict()) gives the weights, e.g. a sharded model's gathered in
@@ -274,13 +298,7 @@ def save_pretrained(model: VLM, tok: Tokenizer, path: str | os.PathLike, state: 
         (tmp / TOKENIZER_CONFIG).write_text(json.dumps(bos, indent=2) + "\n")
         for f in tmp.iterdir():  # safetensors writes its file private
             os.chmod(f, 0o666 & ~umask())
-        old = None
-        if d.exists():
-            old = Path(tempfile.mkdtemp(dir=d.parent, prefix=d.name + ".old-"))
-            os.replace(d, old / d.name)
-        os.replace(tmp, d)
-        if old is not None:
-            shutil.rmtree(old)
+        _swap_in(tmp, d)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
