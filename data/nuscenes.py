@@ -135,6 +135,16 @@ class Table:
             raise DataError(f"{self.path}: record {rec['token']!r}: field {name!r}: expected a string, got {v!r:.80}")
         return v
 
+    def relative_path(self, rec: dict, name: str) -> str:
+        """A file name under the dataroot: a string that is not absolute and never steps up ('..'), since the
+        dataroot joined with '/etc/x' or '../x' names a file outside it."""
+        v = self.text(rec, name)
+        parts = v.replace("\\", "/").split("/")
+        if not v or v.startswith("/") or ".." in parts:
+            raise DataError(f"{self.path}: record {rec['token']!r}: field {name!r}: expected a path inside the "
+                            f"dataroot, got {v!r:.80}")
+        return v
+
     def flag(self, rec: dict, name: str) -> bool:
         """A field that must be a JSON true / false (a string such as "no" would read as true)."""
         v = self.field(rec, name)
@@ -402,7 +412,7 @@ class Converter:
         out = []
         for cam in self.cameras:
             sd = self.db.keyframe_record(sample_token, cam)
-            path = self.db.dataroot / self.db.t["sample_data"].text(sd, "filename")
+            path = self.db.dataroot / self.db.t["sample_data"].relative_path(sd, "filename")
             if self.check_images and path.is_dir():
                 raise DataError(f"{path}: image of sample {sample_token!r} ({cam}) is a directory, not a file")
             if self.check_images and not path.is_file():

@@ -320,6 +320,11 @@ def _break(root, table, edit):
      "record 'sensor-LIDAR_TOP': field 'channel': expected a string, got None"),
     ("sample_data", lambda rows: rows[0].update(is_key_frame="yes"),
      "record 'sd-s-A-0-LIDAR_TOP': field 'is_key_frame': expected true or false, got 'yes'"),
+    ("sample_data", lambda rows: rows[1].update(filename="/etc/hostname"),
+     "record 'sd-s-A-0-CAM_FRONT': field 'filename': expected a path inside the dataroot, got '/etc/hostname'"),
+    ("sample_data", lambda rows: rows[1].update(filename="samples/../../outside.jpg"),
+     "record 'sd-s-A-0-CAM_FRONT': field 'filename': expected a path inside the dataroot, got "
+     "'samples/../../outside.jpg'"),
     ("sample_annotation", lambda rows: rows[0].update(instance_token=["inst-car"]),
      "record 'ann-inst-car-4': field 'instance_token': expected a string, got ['inst-car']"),
     ("sample", lambda rows: rows.append(dict(rows[0])), "record 15: duplicate token 's-A-0' (a token names one record)"),
