@@ -190,3 +190,12 @@ def test_prompts_hold_token_ids_and_load_their_images_when_a_batch_needs_them(tm
     assert all(x.shape == (2, 3, 56, 56) and not x.any() for x in blank)
     assert model.prepare(prompts["drop"]).pixel_values == [None] * 4
     assert len(prompts["drop"][0].input_ids) < len(prompts["real"][0].input_ids)  # no image tokens either
+
+
+def test_tiny_deep_is_tiny_with_twice_the_lm_layers():
+    tiny, deep = preset("tiny"), preset("tiny-deep")
+    assert (tiny.lm.num_hidden_layers, deep.lm.num_hidden_layers) == (4, 8)
+    assert {**deep.lm.to_dict(), "num_hidden_layers": 4} == tiny.lm.to_dict()
+    assert deep.vision.to_dict() == tiny.vision.to_dict()
+    with pytest.raises(ValueError, match="unknown preset 'tiny-wide'; choose 'micro', 'tiny', 'tiny-deep' or 'small'"):
+        preset("tiny-wide")
