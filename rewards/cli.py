@@ -227,8 +227,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="L2 / collision protocol: stp3 (cumulative, the paper's; default) or uniad (per step)")
     ap.add_argument("--collision", choices=COLLISION_MODES, default="grid",
                     help="collision check: grid (ST-P3's 0.5 m occupancy raster; default) or polygon (exact boxes)")
+    ap.add_argument("--no-think", action="store_true",
+                    help="score the format reward as `drive-r1 eval` scores a no-CoT model: the trajectory block "
+                         "alone (by default it needs <think>...</think> before the trajectory); with --against, "
+                         "for both files")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
     args = ap.parse_args(argv)
+    args.reward_config = RewardConfig(require_think=not args.no_think)
     if args.resamples is not None and not args.against:
         ap.error("--resamples goes with --against")
     samples = read_samples(args.data)
@@ -237,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     check_ids(rep, len(preds), args.predictions, args.data)
     if args.against:
         return _compare(args, samples, preds, rep)
-    result = score_predictions(samples, preds, args.protocol, args.collision)
+    result = score_predictions(samples, preds, args.protocol, args.collision, args.reward_config)
     print(rep.line(), file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps(result, allow_nan=False))
@@ -252,8 +257,8 @@ def _compare(args: argparse.Namespace, samples: list[PlanningSample], preds: lis
     base = read_predictions(args.against)
     _, base_rep = match_predictions(samples, base)
     check_ids(base_rep, len(base), args.against, args.data)
-    a = sample_scores(samples, base, args.protocol, args.collision)
-    b = sample_scores(samples, preds, args.protocol, args.collision)
+    a = sample_scores(samples, base, args.protocol, args.collision, args.reward_config)
+    b = sample_scores(samples, preds, args.protocol, args.collision, args.reward_config)
     result = compare(a, b, args.protocol, args.resamples or RESAMPLES, args.seed)
     out = sys.stderr if args.json else sys.stdout
     print(f"predictions {args.predictions}: {rep.line()}", file=out)

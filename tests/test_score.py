@@ -123,3 +123,28 @@ def test_library_inputs_dicts_and_arrays():
     assert r["parse_failures"] == 2 and r["l2"]["avg"] == 0.0  # NaN and 20 km away fail; 'a' is exact
     with pytest.raises(ValueError, match="prediction for 'a': expected 6"):
         score_predictions(samples, {"a": np.zeros((5, 2))})
+
+
+def test_no_think_scores_a_no_cot_answer_as_eval_does(tmp_path, capsys):
+    """A no-CoT model writes the trajectory alone: its format reward is 0 under the default (a <think> block is
+    required) and 1 with --no-think, which wants the trajectory alone, as `drive-r1 eval` scores a no-CoT model
+    (RewardConfig(require_think=False))."""
+    data, pred = _write(tmp_path, [{"id": s, "text": format_trajectory(GT)} for s in "abc"])
+    cot = tmp_path / "cot.jsonl"
+    cot.write_text("".join(json.dumps({"id": s, "text": _text(GT)}) + "\n" for s in "abc"))
+    formats = {}
+    for extra in ([], ["--no-think"]):
+        assert drive_r1(["score", "--data", data, "--predictions", pred, "--json", *extra]) == 0
+        formats[bool(extra)] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rewards"]["format"]
+    assert formats == {False: 0.0, True: 1.0}
+    assert score_predictions(_samples(), {s: format_trajectory(GT) for s in "abc"},
+                             reward_config=RewardConfig(require_think=False))["rewards"]["format"] == 1.0
+    # --against scores both files alike: by default the CoT file's format is 1 and the no-CoT file's 0; with
+    # --no-think the other way round (the format then wants the trajectory alone)
+    diffs = {}
+    for extra in ([], ["--no-think"]):
+        assert drive_r1(["score", "--data", data, "--predictions", str(cot), "--against", pred, "--json",
+                         "--resamples", "50", *extra]) == 0
+        diffs[bool(extra)] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["reward_format"]
+    assert [(d["predictions"], d["against"], d["diff"]) for d in (diffs[False], diffs[True])] == [
+        (1.0, 0.0, 1.0), (0.0, 1.0, -1.0)]
