@@ -60,6 +60,9 @@ class PipelineConfig:
     parallel: int = 2  # independent single-process steps run side by side, one thread each (1 = one by one)
     viz_samples: int = 4  # sample pictures written by the demo
     fsdp: bool = False  # with NPROC >= 2, every SFT and GRPO step after stage 0 shards its model (train.fsdp)
+    model_preset: str = ""  # vlm preset of the fresh model that the first training step builds (stage 0 with
+    # vision_pretrain, else stage-1): micro | tiny | tiny-deep | small; "" = that step config's model.preset. Every
+    # later step starts from it. `--set model_preset=tiny-deep` is the model-size check (docs/EXPERIMENTS.md)
     seed: int = 0  # every training step's train.seed (data order, sampling) and the fresh model's model.init_seed;
     # the world (data.seed) stays, so runs with different seeds are scored on the same val scenes
     # `eval-fresh` (`make eval-fresh`): the trained models on val scenes of another world seed, which no setting was
@@ -87,6 +90,13 @@ class Pipeline:
         if self.cfg.fresh_seed < -1:
             raise SystemExit(f"pipeline: fresh_seed must be a world seed >= 0, or -1 for data.seed + 1; got "
                              f"{self.cfg.fresh_seed}")
+        if self.cfg.model_preset:
+            from vlm import preset
+
+            try:
+                preset(self.cfg.model_preset)
+            except ValueError as e:
+                raise SystemExit(f"pipeline: model_preset: {e}") from None
         self.timings_path = runs / "timings.json"
         self.timings = json.loads(self.timings_path.read_text()) if self.timings_path.is_file() else {}
 
@@ -175,11 +185,14 @@ class Pipeline:
         if self.cfg.stage2_from not in ("stage1", "probe"):
             raise SystemExit(f"pipeline: stage2_from = {self.cfg.stage2_from!r}; choose 'stage1' or 'probe'")
         train = self.data_dir / "train.jsonl"
+        fresh = [f"model.preset={self.cfg.model_preset}"] if self.cfg.model_preset else []
         stage1 = [f"data.train={train}"]
         if self.cfg.vision_pretrain:
             self._train("stage0", "sft", "stage0_vision.toml", [f"data.train={train}",
-                                                                 f"data.val={self.data_dir / 'val.jsonl'}"])
+                                                                 f"data.val={self.data_dir / 'val.jsonl'}", *fresh])
             stage1 += [f"model.init={self.model('stage0')}"]
+        else:
+            stage1 += fresh
         self._train("stage1", "sft", "stage1_qa.toml", stage1)
         paper = self.cfg.stage2_from == "stage1"
         init = f"model.init={self.model('stage1')}"

@@ -9,8 +9,8 @@ from drive_r1.pipeline import Pipeline
 
 
 def _plan(tmp_path, stage2_from: str, baselines: bool = True, vision: bool = False,
-          seed: int = 0) -> list[list[tuple[str, dict]]]:
-    p = Pipeline("micro", tmp_path, 1)
+          seed: int = 0, overrides: tuple[str, ...] = ()) -> list[list[tuple[str, dict]]]:
+    p = Pipeline("micro", tmp_path, 1, list(overrides))
     p.cfg.stage2_from, p.cfg.baselines, p.cfg.vision_pretrain, p.cfg.seed = stage2_from, baselines, vision, seed
     batches = []
 
@@ -79,6 +79,24 @@ def test_seed_reaches_every_training_step_and_not_the_world(tmp_path):
     assert not any("data.seed" in s for s in rows.values())
     default = {n: s for b in _plan(tmp_path, "probe") for n, s in b}
     assert all(default[n]["train.seed"] == "0" for n in default if n != "fast-slow")
+
+
+@pytest.mark.parametrize("vision, fresh", [(True, "stage0"), (False, "stage1")])
+def test_model_preset_reaches_only_the_step_that_builds_the_fresh_model(tmp_path, vision, fresh):
+    rows = {n: s for b in _plan(tmp_path, "probe", vision=vision, overrides=("model_preset=tiny-deep",))
+            for n, s in b}
+    assert [n for n, s in rows.items() if "model.preset" in s] == [fresh]
+    assert rows[fresh]["model.preset"] == "tiny-deep" and "model.init" not in rows[fresh]
+    default = {n: s for b in _plan(tmp_path, "probe", vision=vision) for n, s in b}
+    assert not any("model.preset" in s for s in default.values())  # "": the step config's own preset
+
+
+def test_an_unknown_model_preset_is_named_before_anything_runs(tmp_path):
+    with pytest.raises(SystemExit) as e:
+        Pipeline("micro", tmp_path / "run", 1, ["model_preset=tiny-wide"])
+    assert str(e.value) == ("pipeline: model_preset: unknown preset 'tiny-wide'; choose 'micro', 'tiny', "
+                            "'tiny-deep' or 'small'")
+    assert not (tmp_path / "run").exists()
 
 
 def test_without_baselines_only_the_fast_and_slow_row_follows(tmp_path):
