@@ -10,7 +10,8 @@ PRESET  ?= tiny-vision
 RUNS    ?= runs/$(PRESET)
 NPROC   ?= 1
 SET     ?=
-# SET="stage2_from=stage1 quantile=0.8" overrides keys of configs/$(PRESET)/pipeline.toml
+# SET="stage2_from=stage1 quantile=0.8" overrides keys of configs/$(PRESET)/pipeline.toml; SET="stage0:train.steps=600"
+# a key of one training step's config
 PIPE    := $(PYTHON) -m drive_r1.pipeline --preset $(PRESET) --runs $(RUNS) --nproc $(NPROC) $(foreach s,$(SET),--set $(s))
 
 .PHONY: setup test lint demo data train-sft train-grpo eval eval-fresh bench bench-setup clean

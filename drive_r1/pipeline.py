@@ -9,8 +9,8 @@ Training steps resume from the checkpoints they find under RUNS; `--fresh` delet
 Every training and eval step is a `drive-r1` command run as a subprocess (under `torchrun --nproc_per_node N`
 when N > 1) with the preset's TOML config from `configs/PRESET/`, so each step can also be run by hand: the
 command lines are printed. Wall times per step go to RUNS/timings.json, the resolved pipeline config to
-RUNS/pipeline.toml. `--set` overrides a pipeline.toml key (e.g. `--set stage2_from=stage1`); the step configs are
-changed by editing them or by running a step by hand.
+RUNS/pipeline.toml. `--set` overrides a pipeline.toml key (e.g. `--set stage2_from=stage1`), and `--set
+STEP:KEY=VALUE` a key of one training step's config (e.g. `--set stage0:train.steps=600`; pipeline key step_set).
 """
 
 from __future__ import annotations
@@ -63,6 +63,9 @@ class PipelineConfig:
     model_preset: str = ""  # vlm preset of the fresh model that the first training step builds (stage 0 with
     # vision_pretrain, else stage-1): micro | tiny | tiny-deep | small; "" = that step config's model.preset. Every
     # later step starts from it. `--set model_preset=tiny-deep` is the model-size check (docs/EXPERIMENTS.md)
+    # "STEP:KEY=VALUE" overrides of one training step's config (STEP: stage0, stage1, probe, nocot, cot_mix,
+    # cot_long, cot_short or grpo), after the pipeline's own; `--set stage0:train.steps=600` appends one
+    step_set: list[str] = field(default_factory=list)
     seed: int = 0  # every training step's train.seed (data order, sampling) and the fresh model's model.init_seed;
     # the world (data.seed) stays, so runs with different seeds are scored on the same val scenes
     # `eval-fresh` (`make eval-fresh`): the trained models on val scenes of another world seed, which no setting was
@@ -78,10 +81,14 @@ class Pipeline:
         if not (self.configs / "pipeline.toml").is_file():
             known = sorted(p.name for p in (REPO / "configs").iterdir() if (p / "pipeline.toml").is_file())
             raise SystemExit(f"pipeline: no preset {preset!r} (configs/{preset}/pipeline.toml); known: {known}")
+        steps = [o for o in overrides if ":" in o.split("=", 1)[0]]
         try:
-            self.cfg = load_config(PipelineConfig, self.configs / "pipeline.toml", overrides)
+            self.cfg = load_config(PipelineConfig, self.configs / "pipeline.toml",
+                                   [o for o in overrides if o not in steps])
         except ConfigError as e:
             raise SystemExit(f"pipeline: {e}") from None
+        self.cfg.step_set = list(self.cfg.step_set) + steps
+        self.step_sets = self._check_step_sets()
         self.parallel = max(1, self.cfg.parallel)
         if self.cfg.fsdp and nproc < 2:
             raise SystemExit("pipeline: fsdp = true shards over ranks: run with NPROC=2 or more")
@@ -141,6 +148,36 @@ class Pipeline:
 
             atomic_write_text(self.timings_path, json.dumps(self.timings, indent=2) + "\n")
 
+    def _step_config(self, name: str) -> str:
+        """The configs/PRESET/ file a training step runs with."""
+        files = {"stage0": "stage0_vision.toml", "stage1": "stage1_qa.toml", "probe": "nocot.toml",
+                 "nocot": "nocot.toml" if self.cfg.stage2_from == "stage1" else "stage2.toml", "grpo": "grpo.toml"}
+        return files.get(name, "stage2.toml")
+
+    def _check_step_sets(self) -> dict[str, list[str]]:
+        """`step_set` by step, each override checked against its step's config file before anything runs."""
+        runs = {"stage1", "nocot", "cot_mix", "cot_long", "cot_short", "grpo"}
+        runs |= {"stage0"} if self.cfg.vision_pretrain else set()
+        runs |= {"probe"} if self.cfg.stage2_from == "probe" else set()
+        out: dict[str, list[str]] = {}
+        for item in self.cfg.step_set:
+            name, _, setting = item.partition(":")
+            if name not in runs:
+                raise SystemExit(f"pipeline: step_set {item!r}: this pipeline has no training step {name!r} "
+                                 f"(it has {', '.join(sorted(runs))})")
+            out.setdefault(name, []).append(setting)
+        if out:
+            from drive_r1.recipes.grpo import GRPORecipe
+            from drive_r1.recipes.sft import SFTRecipe
+
+            for name, sets in out.items():
+                try:
+                    load_config(GRPORecipe if name == "grpo" else SFTRecipe,
+                                self.configs / self._step_config(name), sets)
+                except ConfigError as e:
+                    raise SystemExit(f"pipeline: step_set for {name}: {e}") from None  # e names the file
+        return out
+
     @property
     def frozen(self) -> list[str]:
         """With vision_pretrain, every SFT step after stage 0 keeps its ViT fixed (GRPO configs freeze it anyway)."""
@@ -153,6 +190,7 @@ class Pipeline:
             sets = sets + self.frozen
         if self.cfg.fsdp and name != "stage0":  # stage 0 trains the ViT's detectors, which have no FSDP path
             sets = sets + ["train.fsdp=true"]
+        sets = sets + self.step_sets.get(name, [])
         for s in sets:
             args += ["--set", s]
         return name, args
@@ -306,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nproc", type=int, default=int(os.environ.get("NPROC", "1")),
                     help="processes per step (torchrun) for training and eval (default 1)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a key of configs/PRESET/pipeline.toml, e.g. --set stage2_from=stage1 (repeatable)")
+                    help="override a key of configs/PRESET/pipeline.toml, e.g. --set stage2_from=stage1, or with "
+                         "STEP: a key of one training step's config, e.g. --set stage0:train.steps=600 (repeatable)")
     ap.add_argument("--fresh", action="store_true",
                     help="delete the run directory first; otherwise each training step resumes from the checkpoint "
                          "it finds there, so a finished step is not redone even if its config changed")

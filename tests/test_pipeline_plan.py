@@ -99,6 +99,33 @@ def test_an_unknown_model_preset_is_named_before_anything_runs(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_a_step_set_reaches_only_its_step_after_the_pipelines_own_sets(tmp_path):
+    sets = ("stage0:train.steps=600", "stage0:vision_balance=0.5", "cot_mix:train.lr=1e-3", "cot_mix:train.seed=5")
+    p = Pipeline("micro", tmp_path, 1, ["vision_pretrain=true", *sets])
+    assert p.cfg.step_set == list(sets)  # what RUNS/pipeline.toml records
+    rows = {n: s for b in _plan(tmp_path, "probe", vision=True, overrides=("vision_pretrain=true", *sets)) for n, s in b}
+    assert (rows["stage0"]["train.steps"], rows["stage0"]["vision_balance"]) == ("600", "0.5")
+    assert rows["cot_mix"]["train.lr"] == "1e-3" and rows["cot_mix"]["train.seed"] == "5"  # the step's set wins
+    others = [n for n in rows if n not in ("stage0", "cot_mix", "fast-slow")]
+    assert len(others) == 5 and not any("train.steps" in rows[n] or "train.lr" in rows[n] for n in others)
+    assert all(rows[n]["train.seed"] == "0" for n in others)
+
+
+@pytest.mark.parametrize("setting, needle", [
+    ("stage9:train.steps=1", "pipeline: step_set 'stage9:train.steps=1': this pipeline has no training step 'stage9'"),
+    ("stage0:train.steps=1", "pipeline: step_set 'stage0:train.steps=1': this pipeline has no training step 'stage0'"),
+    ("stage1:train.stepz=1", "pipeline: step_set for stage1: *configs/micro/stage1_qa.toml: unknown key 'train.stepz'"),
+    ("grpo:train.steps=many", "pipeline: step_set for grpo: *configs/micro/grpo.toml: key 'train.steps': expected an "
+                              "integer, got 'many'"),
+])
+def test_a_bad_step_set_is_named_before_anything_runs(tmp_path, setting, needle):
+    with pytest.raises(SystemExit) as e:
+        Pipeline("micro", tmp_path / "run", 1, ["vision_pretrain=false", setting])
+    head, _, tail = needle.partition("*")
+    assert str(e.value).startswith(head) and tail in str(e.value) and "\n" not in str(e.value)
+    assert not (tmp_path / "run").exists()
+
+
 def test_without_baselines_only_the_fast_and_slow_row_follows(tmp_path):
     names = [[n for n, _ in b] for b in _plan(tmp_path, "stage1", baselines=False)]
     assert names == [["stage1"], ["nocot"], ["fast-slow"], ["cot_mix"]]
