@@ -60,9 +60,10 @@ class PipelineConfig:
     parallel: int = 2  # independent single-process steps run side by side, one thread each (1 = one by one)
     viz_samples: int = 4  # sample pictures written by the demo
     fsdp: bool = False  # with NPROC >= 2, every SFT and GRPO step after stage 0 shards its model (train.fsdp)
-    model_preset: str = ""  # vlm preset of the fresh model that the first training step builds (stage 0 with
-    # vision_pretrain, else stage-1): micro | tiny | tiny-deep | small; "" = that step config's model.preset. Every
-    # later step starts from it. `--set model_preset=tiny-deep` is the model-size check (docs/EXPERIMENTS.md)
+    # The vlm preset of the fresh model that the first training step builds (stage 0 with vision_pretrain, else
+    # stage-1), which every later step starts from: micro | tiny | tiny-deep | small; "" = that step config's
+    # model.preset. A step_set of that step's model.preset; `--set model_preset=tiny-deep` is the model-size check
+    model_preset: str = ""
     # "STEP:KEY=VALUE" overrides of one training step's config (STEP: stage0, stage1, probe, nocot, cot_mix,
     # cot_long, cot_short or grpo), after the pipeline's own; `--set stage0:train.steps=600` appends one
     step_set: list[str] = field(default_factory=list)
@@ -88,6 +89,13 @@ class Pipeline:
         except ConfigError as e:
             raise SystemExit(f"pipeline: {e}") from None
         self.cfg.step_set = list(self.cfg.step_set) + steps
+        if self.cfg.model_preset:
+            from vlm import preset
+
+            try:
+                preset(self.cfg.model_preset)
+            except ValueError as e:
+                raise SystemExit(f"pipeline: model_preset: {e}") from None
         self.step_sets = self._check_step_sets()
         self.parallel = max(1, self.cfg.parallel)
         if self.cfg.fsdp and nproc < 2:
@@ -97,13 +105,6 @@ class Pipeline:
         if self.cfg.fresh_seed < -1:
             raise SystemExit(f"pipeline: fresh_seed must be a world seed >= 0, or -1 for data.seed + 1; got "
                              f"{self.cfg.fresh_seed}")
-        if self.cfg.model_preset:
-            from vlm import preset
-
-            try:
-                preset(self.cfg.model_preset)
-            except ValueError as e:
-                raise SystemExit(f"pipeline: model_preset: {e}") from None
         self.timings_path = runs / "timings.json"
         self.timings = json.loads(self.timings_path.read_text()) if self.timings_path.is_file() else {}
 
@@ -160,6 +161,8 @@ class Pipeline:
         runs |= {"stage0"} if self.cfg.vision_pretrain else set()
         runs |= {"probe"} if self.cfg.stage2_from == "probe" else set()
         out: dict[str, list[str]] = {}
+        if self.cfg.model_preset:  # the step that builds the fresh model; the user's own step sets come after
+            out["stage0" if self.cfg.vision_pretrain else "stage1"] = [f"model.preset={self.cfg.model_preset}"]
         for item in self.cfg.step_set:
             name, _, setting = item.partition(":")
             if name not in runs:
@@ -223,14 +226,11 @@ class Pipeline:
         if self.cfg.stage2_from not in ("stage1", "probe"):
             raise SystemExit(f"pipeline: stage2_from = {self.cfg.stage2_from!r}; choose 'stage1' or 'probe'")
         train = self.data_dir / "train.jsonl"
-        fresh = [f"model.preset={self.cfg.model_preset}"] if self.cfg.model_preset else []
         stage1 = [f"data.train={train}"]
         if self.cfg.vision_pretrain:
             self._train("stage0", "sft", "stage0_vision.toml", [f"data.train={train}",
-                                                                 f"data.val={self.data_dir / 'val.jsonl'}", *fresh])
+                                                                 f"data.val={self.data_dir / 'val.jsonl'}"])
             stage1 += [f"model.init={self.model('stage0')}"]
-        else:
-            stage1 += fresh
         self._train("stage1", "sft", "stage1_qa.toml", stage1)
         paper = self.cfg.stage2_from == "stage1"
         init = f"model.init={self.model('stage1')}"

@@ -10,8 +10,9 @@ from drive_r1.pipeline import Pipeline
 
 def _plan(tmp_path, stage2_from: str, baselines: bool = True, vision: bool = False,
           seed: int = 0, overrides: tuple[str, ...] = ()) -> list[list[tuple[str, dict]]]:
-    p = Pipeline("micro", tmp_path, 1, list(overrides))
-    p.cfg.stage2_from, p.cfg.baselines, p.cfg.vision_pretrain, p.cfg.seed = stage2_from, baselines, vision, seed
+    structure = [f"stage2_from={stage2_from}", f"baselines={str(baselines).lower()}",
+                 f"vision_pretrain={str(vision).lower()}", f"seed={seed}"]
+    p = Pipeline("micro", tmp_path, 1, structure + list(overrides))  # settings the step sets are checked against
     batches = []
 
     def record(jobs, distributed=True):
@@ -89,6 +90,9 @@ def test_model_preset_reaches_only_the_step_that_builds_the_fresh_model(tmp_path
     assert rows[fresh]["model.preset"] == "tiny-deep" and "model.init" not in rows[fresh]
     default = {n: s for b in _plan(tmp_path, "probe", vision=vision) for n, s in b}
     assert not any("model.preset" in s for s in default.values())  # "": the step config's own preset
+    mine = {n: s for b in _plan(tmp_path, "probe", vision=vision,
+                                overrides=("model_preset=tiny-deep", f"{fresh}:model.preset=small")) for n, s in b}
+    assert mine[fresh]["model.preset"] == "small"  # a step_set of the same key comes after, so it wins
 
 
 def test_an_unknown_model_preset_is_named_before_anything_runs(tmp_path):
@@ -103,7 +107,7 @@ def test_a_step_set_reaches_only_its_step_after_the_pipelines_own_sets(tmp_path)
     sets = ("stage0:train.steps=600", "stage0:vision_balance=0.5", "cot_mix:train.lr=1e-3", "cot_mix:train.seed=5")
     p = Pipeline("micro", tmp_path, 1, ["vision_pretrain=true", *sets])
     assert p.cfg.step_set == list(sets)  # what RUNS/pipeline.toml records
-    rows = {n: s for b in _plan(tmp_path, "probe", vision=True, overrides=("vision_pretrain=true", *sets)) for n, s in b}
+    rows = {n: s for b in _plan(tmp_path, "probe", vision=True, overrides=sets) for n, s in b}
     assert (rows["stage0"]["train.steps"], rows["stage0"]["vision_balance"]) == ("600", "0.5")
     assert rows["cot_mix"]["train.lr"] == "1e-3" and rows["cot_mix"]["train.seed"] == "5"  # the step's set wins
     others = [n for n in rows if n not in ("stage0", "cot_mix", "fast-slow")]
