@@ -161,7 +161,7 @@ def sample_rewards(
         total, comps = compute_rewards(parsed, samples, reward_config)
         return {**comps, "total": total}
     cfg = reward_config or RewardConfig()
-    return {"trajectory": trajectory_reward(parsed, samples, cfg.distance)}
+    return {"trajectory": trajectory_reward(parsed, samples, cfg.distance, cfg.shape)}
 
 
 def score_predictions(
@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                          "for both files")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
     args = ap.parse_args(argv)
-    args.reward_config = RewardConfig(require_think=not args.no_think)
+    reward_config = RewardConfig(require_think=not args.no_think)
     if args.resamples is not None and not args.against:
         ap.error("--resamples goes with --against")
     samples = read_samples(args.data)
@@ -241,8 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     _, rep = match_predictions(samples, preds)
     check_ids(rep, len(preds), args.predictions, args.data)
     if args.against:
-        return _compare(args, samples, preds, rep)
-    result = score_predictions(samples, preds, args.protocol, args.collision, args.reward_config)
+        return _compare(args, samples, preds, rep, reward_config)
+    result = score_predictions(samples, preds, args.protocol, args.collision, reward_config)
     print(rep.line(), file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps(result, allow_nan=False))
@@ -251,14 +251,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _compare(args: argparse.Namespace, samples: list[PlanningSample], preds: list, rep: IdReport) -> int:
+def _compare(args: argparse.Namespace, samples: list[PlanningSample], preds: list, rep: IdReport,
+             reward_config: RewardConfig) -> int:
     from .compare import RESAMPLES, compare, comparison_table, sample_scores  # compare reads this module
 
     base = read_predictions(args.against)
     _, base_rep = match_predictions(samples, base)
     check_ids(base_rep, len(base), args.against, args.data)
-    a = sample_scores(samples, base, args.protocol, args.collision, args.reward_config)
-    b = sample_scores(samples, preds, args.protocol, args.collision, args.reward_config)
+    a = sample_scores(samples, base, args.protocol, args.collision, reward_config)
+    b = sample_scores(samples, preds, args.protocol, args.collision, reward_config)
     result = compare(a, b, args.protocol, args.resamples or RESAMPLES, args.seed)
     out = sys.stderr if args.json else sys.stdout
     print(f"predictions {args.predictions}: {rep.line()}", file=out)

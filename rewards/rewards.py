@@ -30,6 +30,8 @@ COMPONENTS = ("trajectory", "format", "repetition", "meta_action", "collision", 
 REPETITION_NGRAM = 4  # words; 4-grams ignore the short stock phrases any fluent text repeats
 REPETITION_MIN_WORDS = 3  # shorter sentences ("Go.") are not counted as steps
 DISTANCES = ("stacked", "mean")
+SHAPES = ("paper", "linear")
+LINEAR_FLOOR_M = 10.0  # the linear shape's d cap: R >= 1 - 10 / 2 = -4, also the score of a plan that fails to parse
 
 
 def _as_parsed(items: Sequence[Parsed | str]) -> list[Parsed]:
@@ -51,12 +53,23 @@ def trajectory_distance(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, mode
 
 
 def trajectory_reward(
-    parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample], mode: str = "stacked"
+    parsed: Sequence[Parsed | str], samples: Sequence[PlanningSample], mode: str = "stacked", shape: str = "paper"
 ) -> np.ndarray:
-    """[B] in [0, 1]: 2 e^{-d} / (1 + e^{-d}); 1 at d = 0, 0.538 at d = 1, 0 when parsing failed."""
+    """[B], from d = `trajectory_distance(mode)`.
+
+    paper:  2 e^{-d} / (1 + e^{-d}) in [0, 1]; 1 at d = 0, 0.538 at d = 1, 0 when parsing failed. Convex in d and
+            flat for large d: a plan 6 m off scores about as a plan 3 m off, so the reward ignores the tail that a
+            mean L2 counts (docs/EXPERIMENTS.md, "A linear trajectory reward").
+    linear: 1 - min(d, 10) / 2 in [-4, 1]; the paper's tangent at d = 0 (1, slope -1/2), so every metre costs the
+            same, up to 10 m; a plan that fails to parse scores as d = 10 m (-4). Not the paper's.
+    """
+    if shape not in SHAPES:
+        raise ValueError(f"trajectory reward shape {shape!r} is not one of {list(SHAPES)}")
     pred, ok = points_array(_as_parsed(parsed))
     gt, mask = gt_arrays(samples)
     d = trajectory_distance(pred, gt, mask.astype(np.float64), mode)
+    if shape == "linear":
+        return 1.0 - np.where(ok, np.minimum(d, LINEAR_FLOOR_M), LINEAR_FLOOR_M) / 2.0
     e = np.exp(-d)  # d >= 0, so no overflow; underflow to 0 is the right limit
     return np.where(ok, 2.0 * e / (1.0 + e), 0.0)
 
@@ -214,7 +227,7 @@ class RewardConfig:
     """Which components enter the GRPO reward and with what weight. Defaults: the paper's T+F+R+M, weight 1, and the
     collision term off."""
 
-    trajectory: bool = True  # T: 2e^{-d}/(1+e^{-d})
+    trajectory: bool = True  # T: 2e^{-d}/(1+e^{-d}) (shape "paper")
     format: bool = True  # F: exact <think></think><trajectory></trajectory> structure
     repetition: bool = True  # R: penalty in [-1, 0] on repeated reasoning
     meta_action: bool = True  # M: 0.5 lateral + 0.5 longitudinal
@@ -231,12 +244,15 @@ class RewardConfig:
     w_facts: float = 1.0  # weight of the facts term in the total
     w_mode: float = 1.0  # weight of the mode term in the total
     distance: str = "stacked"  # 'stacked' (paper) | 'mean' (per-waypoint mean)
+    shape: str = "paper"  # T as a function of d: 'paper' 2e^{-d}/(1+e^{-d}) | 'linear' 1 - min(d, 10)/2 (not the paper's)
     require_think: bool = True  # False for no-CoT models: format wants the trajectory alone
     repetition_ngram: int = REPETITION_NGRAM  # n of the repeated-n-gram term
 
     def __post_init__(self) -> None:
         if self.distance not in DISTANCES:
             raise ValueError(f"reward config: distance {self.distance!r} is not one of {list(DISTANCES)}")
+        if self.shape not in SHAPES:
+            raise ValueError(f"reward config: shape {self.shape!r} is not one of {list(SHAPES)}")
         if self.repetition_ngram < 1:
             raise ValueError(f"reward config: repetition_ngram must be >= 1, got {self.repetition_ngram}")
         for f in fields(self):
@@ -276,7 +292,7 @@ def compute_rewards(
         raise ValueError(f"compute_rewards: {len(texts)} completions but {len(samples)} samples")
     parsed = _as_parsed(texts)
     comps = {
-        "trajectory": trajectory_reward(parsed, samples, cfg.distance),
+        "trajectory": trajectory_reward(parsed, samples, cfg.distance, cfg.shape),
         "format": format_reward(parsed, cfg.require_think),
         "repetition": repetition_penalty(parsed, cfg.repetition_ngram),
         "meta_action": meta_action_reward(parsed, samples),

@@ -66,6 +66,28 @@ def test_trajectory_reward_mean_mode_and_mask():
         trajectory_reward([text], [s], mode="max")
 
 
+def test_trajectory_reward_linear_shape():
+    """1 - min(d, 10) / 2, hand-computed: d = 0, 5 (stacked), 10/6 (mean), past the 10 m cap, and a parse failure
+    scores as the cap (-4) where the paper's shape gives 0."""
+    s = sample(future=GT)
+    far = shifted({0: (30.0, 40.0)})  # d = 50 stacked, capped at 10
+    texts = [traj_text(GT), traj_text(shifted({0: (3.0, 4.0)})), traj_text(far), "<trajectory>[(1, 2)]</trajectory>"]
+    r = trajectory_reward(texts, [s] * 4, shape="linear")
+    np.testing.assert_allclose(r, [1.0, 1.0 - 5 / 2, -4.0, -4.0], rtol=1e-12)
+    (r_mean,) = trajectory_reward([traj_text(shifted({0: (3.0, 4.0), 5: (-3.0, 4.0)}))], [s], "mean", "linear")
+    assert r_mean == pytest.approx(1.0 - (10 / 6) / 2, rel=1e-12)
+    # the tangent of the paper's shape at d = 0: the two agree to first order for a small error
+    small = [traj_text(shifted({2: (0.0, 0.01)}))]
+    assert trajectory_reward(small, [s], shape="linear")[0] == pytest.approx(trajectory_reward(small, [s])[0], abs=1e-4)
+    with pytest.raises(ValueError, match="shape"):
+        trajectory_reward(texts, [s] * 4, shape="cubic")
+    with pytest.raises(ValueError, match="reward config: shape 'cubic'"):
+        RewardConfig(shape="cubic")
+    total, comps = compute_rewards(texts[:2], [s] * 2, RewardConfig(shape="linear", format=False, repetition=False,
+                                                                     meta_action=False, w_trajectory=2.0))
+    np.testing.assert_allclose(total, [2.0, 2.0 * (1.0 - 5 / 2)], rtol=1e-12)
+
+
 def test_trajectory_reward_zero_on_parse_failure():
     s = sample(future=GT)
     r = trajectory_reward(["", "<trajectory>[(1, 2)]</trajectory>", traj_text(GT)[:-3]], [s] * 3)
