@@ -113,6 +113,8 @@ def _step_metrics(r: dict[str, float], cfg: GRPOConfig, reward_names: list[str])
     if "rows/alone" in r:  # the reward function gave strata
         m["reward/strata_mixed_frac"] = ratio(r, "groups/mixed", "groups/n")
         m["reward/strata_alone_frac"] = ratio(r, "rows/alone", "completion/length.n")
+    if "rows/block_alone" in r:  # the reward function gave block strata: rows whose block tokens got advantage 0
+        m["reward/block_alone_frac"] = ratio(r, "rows/block_alone", "completion/length.n")
     m["completion/length_mean"], _ = mean_std(r, "completion/length")
     m["completion/truncated_frac"] = ratio(r, "completion/truncated", "completion/length.n")
     m["train/loss"] = r.get("train/loss", 0.0) / cfg.mu
@@ -149,8 +151,10 @@ def grpo_train(
 
     prompts: opaque objects handed to `policy.prepare`; reward_fn(prompts, completions, group_size) ->
     (total [B], {component: [B]}), or (total, components, strata [B] int) to compare each rollout only with its
-    group's rollouts of the same stratum (`losses.group_advantages`). ref_policy: the frozen reference (default: a
-    deep copy of the policy at start).
+    group's rollouts of the same stratum (`losses.group_advantages`), or (total, components, strata or None,
+    block_strata [B] int), with a grammar, to compare the tokens drawn inside its block only with the group's rollouts
+    of the same block stratum (`rollout.token_advantages`). ref_policy: the frozen reference (default: a deep copy of
+    the policy at start).
     grammar: a token automaton (`SamplingParams.grammar`): rollouts are drawn under it, and the policy, old and
     reference log-probs, the ratio and the KL are all those of the masked policies. None: the plain policy.
     With `cfg.grammar_temperature`, every pass uses that temperature on the tokens drawn inside the grammar's block.

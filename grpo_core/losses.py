@@ -88,7 +88,7 @@ def log_ratio(logp: torch.Tensor, old_logp: torch.Tensor, clamp: float = 20.0) -
 def clipped_surrogate(
     logp: torch.Tensor,  # [B, T]
     old_logp: torch.Tensor,  # [B, T]
-    advantages: torch.Tensor,  # [B]
+    advantages: torch.Tensor,  # [B], or [B, T] per token
     eps_low: float = 0.2,
     eps_high: float = 0.2,
     clamp: float = 20.0,
@@ -100,7 +100,7 @@ def clipped_surrogate(
     with A > 0 (TRL's definition of its clip ratios).
     """
     ratio = torch.exp(log_ratio(logp, old_logp, clamp))  # [B, T]
-    adv = advantages[:, None].to(ratio.dtype)  # [B, 1]
+    adv = (advantages[:, None] if advantages.ndim == 1 else advantages).to(ratio.dtype)  # [B, 1] or [B, T]
     unclipped = ratio * adv
     clipped = ratio.clamp(1.0 - eps_low, 1.0 + eps_high) * adv
     loss = -torch.minimum(unclipped, clipped)
@@ -168,7 +168,7 @@ def grpo_token_loss(
     logp: torch.Tensor,  # [B, T] current policy, with grad
     old_logp: torch.Tensor,  # [B, T] rollout-time policy, no grad
     ref_logp: torch.Tensor | None,  # [B, T] frozen reference, no grad; None when beta == 0
-    advantages: torch.Tensor,  # [B]
+    advantages: torch.Tensor,  # [B], or [B, T] per token
     mask: torch.Tensor,  # [B, T] bool
     beta: float = 0.04,
     eps_low: float = 0.2,

@@ -22,7 +22,24 @@ from grpo_core.policy import Completions, SamplingParams
 
 # reward_fn(prompts, completions, G) -> (total [B], {component: [B]}) or (total, components, strata [B] int): with
 # strata, each rollout is compared only with its group's rollouts of the same stratum (losses.group_advantages).
+# A fourth element, a `BlockCredit` (strata may then be None), needs a grammar: the tokens drawn inside its block
+# (state != 0) then take an advantage of their own (`token_advantages`), the tokens before it the group's.
 RewardFn = Callable[[list, Completions, int], tuple[Any, ...]]
+
+
+@dataclass
+class BlockCredit:
+    """How the tokens drawn inside a grammar's block are credited, when a reward function returns one.
+
+    strata [B] int: compare them only with their group's rollouts of the same block stratum (drive-r1: the
+    meta-action the reasoning reached), so that the choice made before the block is part of their baseline.
+    rewards [B]: judge them by this reward instead of the total (drive-r1: the terms the waypoints decide). A reward
+    term fixed before the block is the same whatever the block's tokens are; in their advantage it is noise.
+    Either may be None (the group, the total). Normalised as the total is (`scale_rewards`), by its own spread; with
+    scale_rewards = "batch", block rewards by this rank's batch's std."""
+
+    strata: Any = None
+    rewards: Any = None
 
 
 @dataclass
@@ -33,7 +50,7 @@ class RolloutBatch:
     ids: torch.Tensor  # [B, Tc] long
     gen_mask: torch.Tensor  # [B, Tc] bool, the generated tokens (what completion_hidden must see)
     loss_mask: torch.Tensor  # [B, Tc] bool, gen_mask minus truncated rows when mask_truncated
-    advantages: torch.Tensor  # [B] float32
+    advantages: torch.Tensor  # [B] float32, or [B, Tc] per token with block strata
     old_logp: torch.Tensor | None = None  # [B, Tc], only when mu > 1
     ref_logp: torch.Tensor | None = None  # [B, Tc], only when beta > 0
     allowed: torch.Tensor | None = None  # [S, V] bool, with a grammar: the tokens each automaton state allows
@@ -46,6 +63,27 @@ def _as_rewards(x: Any, n: int, what: str) -> torch.Tensor:
     if t.shape != (n,):
         raise ValueError(f"reward_fn returned {what} of shape {tuple(t.shape)}; expected [{n}] (one per completion)")
     return t.cpu()
+
+
+def _as_strata(x: Any, n: int, what: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x), dtype=torch.long)
+    if t.shape != (n,):
+        raise ValueError(f"reward_fn returned {what} of shape {tuple(t.shape)}; expected [{n}]")
+    return t
+
+
+def token_advantages(
+    adv: torch.Tensor,  # [B] the advantage of the tokens before the block
+    block_adv: torch.Tensor,  # [B] the advantage of the tokens inside it
+    states: torch.Tensor,  # [B, Tc] long, the grammar state each token was drawn in (0 = free text)
+) -> torch.Tensor:
+    """[B, Tc] float32: `block_adv` where a token was drawn inside the grammar's block (state != 0), else `adv`.
+
+    With block strata the block's tokens (drive-r1's waypoints) are compared only with the rollouts of their group
+    that chose the same thing before the block (its meta-action): the choice is part of their state, so a baseline
+    that conditions on it is still a baseline, and a plan that followed a wrong choice well is not pushed away from
+    it. The tokens before the block keep the group's advantage, so the choice itself is still learnt."""
+    return torch.where(states != 0, block_adv[:, None], adv[:, None]).float()
 
 
 def policy_logprobs(
@@ -117,12 +155,20 @@ def rollout(
     if comp.ids.shape[0] != n:
         raise ValueError(f"policy.generate returned {comp.ids.shape[0]} rows for {len(prompts)} prompts x G={g}")
     out = reward_fn(list(prompts), comp, g)
-    if not isinstance(out, tuple) or len(out) not in (2, 3):
-        raise ValueError("reward_fn must return (total, components) or (total, components, strata)")
+    if not isinstance(out, tuple) or len(out) not in (2, 3, 4):
+        raise ValueError("reward_fn must return (total, components), (total, components, strata) or (total, "
+                         "components, strata, BlockCredit)")
     total, components = out[0], out[1]
-    strata = None if len(out) == 2 or out[2] is None else torch.as_tensor(np.asarray(out[2]), dtype=torch.long)
-    if strata is not None and strata.shape != (n,):
-        raise ValueError(f"reward_fn returned strata of shape {tuple(strata.shape)}; expected [{n}]")
+    strata = None if len(out) < 3 or out[2] is None else _as_strata(out[2], n, "strata")
+    block = out[3] if len(out) == 4 else None
+    if block is not None:
+        if not isinstance(block, BlockCredit):
+            raise ValueError(f"reward_fn's fourth element must be a BlockCredit, got {type(block).__name__}")
+        if grammar is None:
+            raise ValueError("reward_fn returned a BlockCredit, which needs a grammar: the block is the tokens drawn "
+                             "inside it")
+        block_strata = None if block.strata is None else _as_strata(block.strata, n, "block strata")
+        block_rewards = None if block.rewards is None else _as_rewards(block.rewards, n, "block rewards")
     rewards = _as_rewards(total, n, "total")
     sums.add_values("reward/total", rewards)
     for name in sorted(components):
@@ -134,6 +180,11 @@ def rollout(
         mean = r["s"] / r["n"]
         batch_std = max((r["sq"] - r["n"] * mean * mean) / max(r["n"] - 1, 1), 0.0) ** 0.5
     adv, zero_std = group_advantages(rewards, g, cfg.scale_rewards, cfg.adv_eps, batch_std, strata)
+    if block is not None:
+        block_adv, _ = group_advantages(rewards if block_rewards is None else block_rewards, g, cfg.scale_rewards,
+                                        cfg.adv_eps, batch_std if block_rewards is None else None, block_strata)
+        if block_strata is not None:
+            sums.add("rows/block_alone", (same_stratum(block_strata, g).sum(2) == 1).sum().item())
     sums.add("groups/zero_std", zero_std.sum().item())
     if strata is not None:  # rows alone in their stratum (advantage 0), and groups that hold more than one stratum
         s = strata.view(-1, g)
@@ -153,6 +204,12 @@ def rollout(
     if cfg.mask_truncated:
         loss_mask = gen_mask & comp.finished.bool().index_select(0, keep_dev)[:, None]
     ids = comp.ids.index_select(0, keep_dev)
+    states = None if grammar is None else grammar.states(ids)
+    if block is not None:
+        adv = token_advantages(adv.index_select(0, keep).to(device), block_adv.index_select(0, keep).to(device),
+                               states)
+    else:
+        adv = adv.index_select(0, keep).to(device)
     kl_weight = None
     if kl_weight_fn is not None:
         kl_weight = torch.as_tensor(kl_weight_fn(ids, gen_mask), dtype=torch.float32, device=device)
@@ -164,8 +221,8 @@ def rollout(
         ids=ids,
         gen_mask=gen_mask,
         loss_mask=loss_mask,
-        advantages=adv.index_select(0, keep).to(device),
+        advantages=adv,
         allowed=None if grammar is None else grammar.allowed.to(device),
-        states=None if grammar is None else grammar.states(ids),
+        states=states,
         kl_weight=kl_weight,
     )

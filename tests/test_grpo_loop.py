@@ -173,6 +173,116 @@ def test_strata_metrics_count_lone_rows_and_mixed_groups():
     assert m["reward/strata_mixed_frac"] == 1.0
 
 
+def test_token_advantages_take_the_block_advantage_inside_the_grammar():
+    from grpo_core.rollout import token_advantages
+    states = torch.tensor([[0, 0, 1, 2, 0], [0, 3, 3, 0, 0]])
+    got = token_advantages(torch.tensor([1.0, -1.0]), torch.tensor([0.5, 2.0]), states)
+    assert got.tolist() == [[1.0, 1.0, 0.5, 0.5, 1.0], [-1.0, 2.0, 2.0, -1.0, -1.0]]
+
+
+OPEN = 7  # the toy grammar's block opens at this token and runs to the end of the completion
+
+
+def _open_grammar(v):
+    """Every token allowed in both states; OPEN moves free text (0) into the block (1), which it never leaves."""
+    from vlm.grammar import TokenGrammar
+    step = torch.zeros(2, v, dtype=torch.int16)
+    step[0, OPEN] = 1
+    step[1] = 1
+    return TokenGrammar(torch.ones(2, v, dtype=torch.bool), step)
+
+
+def test_block_strata_give_the_block_tokens_their_strata_advantage():
+    """The rollout's per-token advantages against a slow, straightforward version: before the first OPEN, the
+    group's (r - mean) / (std + eps); from the token after it on, the same with the mean over the row's block
+    stratum (here the parity of the row's first token), and 0 for a row alone in its stratum."""
+    from grpo_core.metrics import Sums
+    from grpo_core.rollout import BlockCredit, rollout
+
+    policy = ToyPolicy()
+    cfg = _cfg(max_new_tokens=8, group_size=4)
+    first = {}
+
+    def fn(prompts, comp, g):
+        r, _ = even_share(prompts, comp, g)
+        first["ids"], first["r"] = comp.ids.clone(), r.double()
+        return r, {"even": r}, None, BlockCredit(strata=comp.ids[:, 0] % 2)
+
+    torch.manual_seed(0)
+    grammar = _open_grammar(policy.cfg.vocab_size)
+    b = rollout(DistEnv(), policy, policy.prepare(PROMPTS[:4]), PROMPTS[:4], fn, cfg, 0, Sums(), grammar)
+    ids, r = first["ids"], first["r"]
+    assert b.advantages.shape == ids.shape
+    expect = torch.zeros(ids.shape, dtype=torch.float64)
+    n_block = 0
+    for i in range(ids.shape[0]):
+        grp = range(i // 4 * 4, i // 4 * 4 + 4)
+        std = torch.stack([r[j] for j in grp]).std().item()
+        group_adv = (r[i] - sum(r[j] for j in grp) / 4) / (std + 1e-4)
+        same = [j for j in grp if ids[j, 0] % 2 == ids[i, 0] % 2]
+        block_adv = 0.0 if len(same) == 1 else (r[i] - sum(r[j] for j in same) / len(same)) / (std + 1e-4)
+        if std == 0:
+            group_adv = block_adv = 0.0
+        opened = False
+        for t in range(ids.shape[1]):
+            expect[i, t] = block_adv if opened else group_adv
+            n_block += opened
+            opened = opened or ids[i, t].item() == OPEN
+    assert n_block > 0  # the draw holds block tokens, so the test can tell the two advantages apart
+    assert torch.allclose(b.advantages.double(), expect, atol=1e-5)
+
+
+def test_block_rewards_judge_the_block_tokens_and_strata_alone_judge_by_the_total():
+    """BlockCredit(rewards=...): the block's tokens take the group advantage of those rewards, the tokens before it
+    the total's; against the formula written out."""
+    from grpo_core.metrics import Sums
+    from grpo_core.rollout import BlockCredit, rollout
+
+    policy = ToyPolicy()
+    seen = {}
+
+    def fn(prompts, comp, g):
+        r, _ = even_share(prompts, comp, g)
+        low = (comp.ids < 16).float().mean(1)  # another reward for the block
+        seen.update(ids=comp.ids.clone(), r=r.double(), low=low.double())
+        return r, {"even": r}, None, BlockCredit(rewards=low)
+
+    torch.manual_seed(1)
+    b = rollout(DistEnv(), policy, policy.prepare(PROMPTS[:4]), PROMPTS[:4], fn, _cfg(max_new_tokens=8), 0, Sums(),
+                _open_grammar(policy.cfg.vocab_size))
+
+    def adv(x):  # [B] -> [B], group of 4, as written in losses.group_advantages' docstring
+        x = x.view(-1, 4)
+        a = (x - x.mean(1, keepdim=True)) / (x.std(1, keepdim=True) + 1e-4)
+        return torch.where((x.amax(1) == x.amin(1))[:, None], torch.zeros_like(a), a).reshape(-1)
+    ids = seen["ids"]
+    opened = (torch.cumsum((ids == OPEN).long(), 1) - (ids == OPEN).long()) > 0  # after the first OPEN
+    assert opened.any() and (~opened).any()
+    expect = torch.where(opened, adv(seen["low"])[:, None], adv(seen["r"])[:, None])
+    assert torch.allclose(b.advantages.double(), expect, atol=1e-5)
+
+
+def test_block_credit_without_a_grammar_or_of_the_wrong_shape_are_clear_errors():
+    from grpo_core.rollout import BlockCredit
+
+    def fn(block):
+        def f(prompts, comp, g):
+            r, _ = even_share(prompts, comp, g)
+            return r, {"even": r}, None, block(comp.ids.shape[0])
+        return f
+    grammar = _open_grammar(ToyPolicy().cfg.vocab_size)
+    with pytest.raises(ValueError, match="BlockCredit, which needs a grammar"):
+        grpo_train(ToyPolicy(), PROMPTS, fn(lambda n: BlockCredit(strata=torch.zeros(n))), _cfg(steps=1), env=DistEnv())
+    with pytest.raises(ValueError, match="block strata of shape"):
+        grpo_train(ToyPolicy(), PROMPTS, fn(lambda n: BlockCredit(strata=torch.zeros(3))), _cfg(steps=1),
+                   env=DistEnv(), grammar=grammar)
+    with pytest.raises(ValueError, match="block rewards of shape"):
+        grpo_train(ToyPolicy(), PROMPTS, fn(lambda n: BlockCredit(rewards=torch.zeros(n + 1))), _cfg(steps=1),
+                   env=DistEnv(), grammar=grammar)
+    with pytest.raises(ValueError, match="must be a BlockCredit"):
+        grpo_train(ToyPolicy(), PROMPTS, fn(lambda n: torch.zeros(n)), _cfg(steps=1), env=DistEnv(), grammar=grammar)
+
+
 def test_held_out_check_runs_at_start_every_k_steps_and_at_the_end(tmp_path):
     """`eval_every` + eval_fn: records at steps 0, K, 2K, ... and the last, each from the policy as it was then, in
     eval mode without grad; here the held-out greedy reward rises as the policy learns the toy task."""

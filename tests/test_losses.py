@@ -109,6 +109,22 @@ def test_clipped_surrogate_hand_values_both_sides():
     assert lp.grad.squeeze(1).tolist() == pytest.approx([0.0, 0.0, 1.5, -0.5], abs=1e-6)
 
 
+def test_clipped_surrogate_per_token_advantages():
+    # the four cases of the test above as one row of four tokens, each with its own advantage
+    old = torch.zeros(1, 4)
+    logp = torch.log(torch.tensor([[1.5, 0.5, 1.5, 0.5]]))
+    adv = torch.tensor([[1.0, -1.0, -1.0, 1.0]])  # [B, T]
+    loss, low, high = clipped_surrogate(logp, old, adv)
+    assert loss[0].tolist() == pytest.approx([-1.2, 0.8, 1.5, -0.5], abs=1e-6)
+    assert low[0].tolist() == [False, True, False, False] and high[0].tolist() == [True, False, False, False]
+    # a [B] advantage is the same as that value on every token of its row
+    rows = torch.tensor([0.7, -0.3])
+    lp2, old2 = torch.log(torch.tensor([[1.1, 0.9, 1.3], [0.7, 1.0, 1.4]])), torch.zeros(2, 3)
+    a, _, _ = clipped_surrogate(lp2, old2, rows)
+    b, _, _ = clipped_surrogate(lp2, old2, rows[:, None].expand(2, 3))
+    assert torch.equal(a, b)
+
+
 def test_log_ratio_is_clamped_before_exp():
     lr = log_ratio(torch.tensor([100.0, -100.0]), torch.zeros(2), clamp=20.0)
     assert lr.tolist() == [20.0, -20.0]

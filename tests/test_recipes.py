@@ -143,6 +143,8 @@ def _grpo(world, out, nproc, *extra):
             "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}",
             "--set", "train.steps=2", "--set", "train.progress=false", "--set", "train.max_new_tokens=12",
             "--set", "stratify_cot_mode=true", "--set", "mode_kl_weight=30",
+            "--set", "constrain_trajectory=true", "--set", "stratify_waypoints=true", "--set", "waypoint_reward=plan",
+            "--set", "waypoint_kl_weight=10",
             "--set", f"data.val={world / 'val.jsonl'}", "--set", "train.eval_every=1", *extra]
     if nproc == 1:
         cmd = [sys.executable, "-m", "drive_r1.cli", *args]
@@ -163,6 +165,7 @@ def test_grpo_under_torchrun_same_metrics_structure(world, tmp_path):
     assert len(single) == len(double) == 2
     assert [sorted(r) for r in single] == [sorted(r) for r in double]
     assert all("reward/strata_mixed_frac" in r for r in single + double)  # stratify_cot_mode reached the engine
+    assert all("reward/block_alone_frac" in r for r in single + double)  # and stratify_waypoints
     assert [r["step"] for r in single_eval] == [r["step"] for r in double_eval] == [0, 1, 2]
     assert [sorted(r) for r in single_eval] == [sorted(r) for r in double_eval]
     keys = {"eval/l2_avg", "eval/collision_avg", "eval/parse_failures", "eval/reward_total", "eval/reward_format",
@@ -321,6 +324,93 @@ def test_cot_mode_strata_reads_the_mode_of_each_completion():
     from rewards.parse import parse_many
 
     assert cot_mode_strata(parse_many([short, long, no_think, long])).tolist() == [0, 1, 0, 1]
+
+
+def test_meta_action_strata_give_one_id_per_stated_pair_and_a_lone_id_otherwise():
+    from drive_r1.recipes.grpo import meta_action_strata
+    from rewards.parse import parse_many
+
+    def cot(decision):
+        return f"<think>Light: none. Ego decision: go. Meta-action: {decision}.</think>\n<trajectory>[(1.00, 0.00)]"
+    texts = [cot("straight, keep speed"), cot("left turn, stop"), cot("straight, keep speed"), "no think",
+             cot("straight, stop"), "<think>I do not know.</think>"]
+    s = meta_action_strata(parse_many(texts)).tolist()
+    assert s[0] == s[2] and len({s[0], s[1], s[4]}) == 3  # equal pairs share an id, others differ
+    assert s[3] == -4 and s[5] == -6  # no stated pair: an id of its own, so it is compared with no other row
+    assert all(0 <= x < 20 for x in (s[0], s[1], s[4]))  # 5 lateral x 4 longitudinal phrases
+
+
+def test_waypoint_credit_of_the_reward_fn_is_the_meta_action_and_the_plan_terms(world):
+    """The reward function's BlockCredit: the meta-action strata and, for waypoint_reward = "plan", the weighted
+    trajectory (and collision) terms of the same completions, the total unchanged."""
+    import types
+
+    import numpy as np
+
+    from data.text import format_trajectory
+    from drive_r1.recipes.grpo import make_reward_fn, meta_action_strata
+    from grpo_core.rollout import BlockCredit
+    from rewards import RewardConfig, compute_rewards
+    from rewards.parse import parse_many
+    from vlm import Tokenizer
+    from vlm.sampler import Completions
+
+    tok = Tokenizer.from_file(world / "init" / "model" / "tokenizer.json")
+    s = read_samples(world / "train.jsonl")[0]
+    plan = format_trajectory(s.future)
+    texts = [f"<think>Light: none. Meta-action: {d}.</think>\n{plan}"  # format_trajectory writes the tags
+             for d in ("straight, keep speed", "straight, stop", "straight, keep speed")]
+    texts[2] = texts[2].replace(plan, format_trajectory([[x + 1.0, y] for x, y in s.future]))
+    rows = [tok.encode(t) for t in texts]
+    n = max(map(len, rows))
+    ids = torch.tensor([r + [0] * (n - len(r)) for r in rows])
+    comp = Completions(ids, ids != -1, torch.zeros(ids.shape), torch.tensor([len(r) for r in rows]),
+                       torch.ones(3, dtype=torch.bool))
+    prompts = [types.SimpleNamespace(sample=s)]
+    cfg = RewardConfig(distance="mean", w_trajectory=2.0, collision=True, w_collision=0.5)
+    total, comps, strata, block = make_reward_fn(tok, cfg, False, True, "plan")(prompts, comp, 3)
+    ref_total, ref = compute_rewards(parse_many(texts), [s] * 3, cfg)
+    np.testing.assert_allclose(total, ref_total)
+    assert strata is None and isinstance(block, BlockCredit)
+    assert block.strata.tolist() == meta_action_strata(parse_many(texts)).tolist()
+    np.testing.assert_allclose(block.rewards, 2.0 * ref["trajectory"] + 0.5 * ref["collision"])
+    assert block.rewards[0] > block.rewards[2]  # the exact plan beats the one 1 m ahead
+    assert make_reward_fn(tok, cfg)(prompts, comp, 3)[2:] == ()  # the paper's credit: no strata, no BlockCredit
+    _, _, _, only_strata = make_reward_fn(tok, cfg, False, True)(prompts, comp, 3)
+    assert only_strata.rewards is None
+
+
+def test_waypoint_kl_weights_weigh_the_tokens_inside_the_grammar():
+    from drive_r1.recipes.grpo import waypoint_kl_weights
+    from vlm.grammar import TokenGrammar
+
+    step = torch.zeros(2, 10, dtype=torch.int16)
+    step[0, 7] = 1  # token 7 opens the block, which runs to the end
+    step[1] = 1
+    grammar = TokenGrammar(torch.ones(2, 10, dtype=torch.bool), step)
+    ids = torch.tensor([[1, 7, 3, 4], [1, 2, 3, 4]])
+    mask = torch.ones(2, 4, dtype=torch.bool)
+    assert waypoint_kl_weights(grammar, 30.0)(ids, mask).tolist() == [[1, 1, 30, 30], [1, 1, 1, 1]]
+    then = lambda i, m: torch.full(i.shape, 2.0)  # noqa: E731  (e.g. the mode token's weights)
+    assert waypoint_kl_weights(grammar, 30.0, then)(ids, mask).tolist() == [[2, 2, 60, 60], [2, 2, 2, 2]]
+
+
+@pytest.mark.parametrize("bad, key", [
+    (["stratify_waypoints=true"], "stratify_waypoints"),
+    (["stratify_waypoints=true", "constrain_trajectory=true", "cot=false"], "stratify_waypoints"),
+    (["waypoint_reward=plan"], "waypoint_reward"),
+    (["waypoint_reward=plans", "constrain_trajectory=true"], "waypoint_reward"),
+    (["waypoint_reward=plan", "constrain_trajectory=true", "rewards.trajectory=false"], "waypoint_reward"),
+    (["waypoint_kl_weight=30"], "waypoint_kl_weight"),
+    (["waypoint_kl_weight=-1", "constrain_trajectory=true"], "waypoint_kl_weight"),
+    (["waypoint_kl_weight=30", "constrain_trajectory=true", "train.beta=0"], "waypoint_kl_weight"),
+])
+def test_waypoint_credit_without_the_grammar_a_cot_or_a_plan_term_is_a_one_line_error(world, tmp_path, bad, key):
+    sets = [x for kv in bad for x in ("--set", kv)]
+    proc = cli("train", "grpo", "--config", "configs/micro/grpo.toml", "--set", f"out={tmp_path / 'g'}",
+               "--set", f"model.init={world / 'init' / 'model'}", "--set", f"data.train={world / 'train.jsonl'}", *sets)
+    one_line_error(proc, key)
+    assert not (tmp_path / "g").exists()
 
 
 @pytest.mark.parametrize("which", ["2B", "4B"])

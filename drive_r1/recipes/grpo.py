@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from data.cot import LONG_LABELS, cot_mode_of
-from data.schema import read_samples
+from data.schema import LATERAL, LONGITUDINAL, read_samples
 from drive_r1.config import ConfigError
 from drive_r1.recipes.common import (
     DataSection,
@@ -45,9 +45,11 @@ from grpo_core.dist import init_distributed, rank_seed, reduce_sums, shard_range
 from grpo_core.fsdp import local
 from grpo_core.grpo import grpo_train
 from grpo_core.policy import Completions, SamplingParams
+from grpo_core.rollout import BlockCredit
 from rewards import RewardConfig, compute_rewards
 from rewards.cli import score_predictions
 from rewards.parse import Parsed, parse_many
+from rewards.rewards import parse_meta_action
 from vlm import Tokenizer
 
 
@@ -63,11 +65,22 @@ class GRPORecipe:
     # grpo_core.losses.group_advantages' strata). Not the paper's. Sampled long CoTs score below short ones, so plain
     # GRPO turns a fast-and-slow model short on the hard scenes, where it plans worse after a short CoT (README).
     stratify_cot_mode: bool = False  # advantages within each group's long / short CoT rollouts (not the paper's)
+    # With constrain_trajectory, how the waypoint tokens (those drawn inside the grammar) are credited; the CoT
+    # tokens keep the group's advantage of the total. Neither is the paper's (docs/EXPERIMENTS.md, "GRPO's greedy
+    # plans run faster"). stratify_waypoints: against only the group's rollouts whose CoT reached the same
+    # meta-action (grpo_core.rollout.BlockCredit), so a plan that follows a wrong decision well is not pushed off
+    # the numbers that decision implies. waypoint_reward = "plan": by the terms the waypoints decide (trajectory,
+    # and collision when on) instead of the total; the others are fixed before the waypoints are written.
+    stratify_waypoints: bool = False  # waypoint advantages within the group's rollouts of one meta-action
+    waypoint_reward: str = "total"  # "total" | "plan": the reward the waypoint tokens are judged by
     # The KL term's weight on the token that chooses the CoT mode: the first " Traffic" (the long CoT's first label)
     # or " Ego" (the short CoT's) of each completion; every other token keeps weight 1. Not the paper's. With strata
     # the long mode's log-odds still fell on every val scene (docs/EXPERIMENTS.md, "The branch token"); a weight of 30 cut the
     # fall to a third in one draw.
     mode_kl_weight: float = 1.0  # beta times this on the mode token's KL; 1 = the plain KL everywhere
+    # With constrain_trajectory: the KL term's weight on every waypoint token (drawn inside the grammar), to hold the
+    # numbers a CoT leads to near the start's while the CoT learns. Not the paper's.
+    waypoint_kl_weight: float = 1.0  # beta times this on the waypoint tokens' KL; 1 = the plain KL
     # The held-out check (`train.eval_every` > 0): greedy plans for the first `eval_limit` samples of `data.val`,
     # decoded as the policy is trained (the grammar with constrain_trajectory), scored with this run's rewards, the
     # paper's four and L2 / collision (ST-P3), into OUT/train/eval.jsonl.
@@ -110,14 +123,41 @@ def mode_kl_weights(ids: torch.Tensor, gen_mask: torch.Tensor, mode_ids: Sequenc
     return 1.0 + (weight - 1.0) * first.float()
 
 
-def make_reward_fn(tok: Tokenizer, cfg: RewardConfig, stratify_cot_mode: bool = False):
+def meta_action_strata(parsed: Sequence[Parsed]) -> np.ndarray:
+    """[B] int: the (lateral, longitudinal) pair the reasoning states, one id per pair; a row that states none gets
+    an id of its own (-1 - row), so it is compared with no other."""
+    ids = {(a, b): i for i, (a, b) in enumerate((a, b) for a in LATERAL for b in LONGITUDINAL)}
+    out = np.empty(len(parsed), dtype=np.int64)
+    for i, p in enumerate(parsed):
+        out[i] = ids.get(parse_meta_action(p.think), -1 - i)
+    return out
+
+
+PLAN_TERMS = ("trajectory", "collision")  # the reward terms the waypoints decide; the rest is fixed before them
+
+
+def waypoint_kl_weights(grammar, weight: float, then=None):
+    """kl_weight_fn: `weight` on each token drawn inside the grammar (state != 0), 1 elsewhere; times `then`'s."""
+    def fn(ids: torch.Tensor, gen_mask: torch.Tensor) -> torch.Tensor:
+        w = torch.where(grammar.states(ids) != 0, weight, 1.0)
+        return w if then is None else w * then(ids, gen_mask)
+    return fn
+
+
+def make_reward_fn(tok: Tokenizer, cfg: RewardConfig, stratify_cot_mode: bool = False,
+                   stratify_waypoints: bool = False, waypoint_reward: str = "total"):
+    weights = cfg.weights()
+
     def reward_fn(prompts: Sequence[DrivePrompt], completions: Completions, group_size: int):
         parsed = parse_many(decode_completions(tok, completions))  # once, for the rewards and the strata
         samples = [p.sample for p in prompts for _ in range(group_size)]  # row p*G+g belongs to prompt p
         total, comps = compute_rewards(parsed, samples, cfg)
-        if stratify_cot_mode:
-            return np.asarray(total, dtype=np.float64), comps, cot_mode_strata(parsed)
-        return np.asarray(total, dtype=np.float64), comps
+        total = np.asarray(total, dtype=np.float64)
+        strata = cot_mode_strata(parsed) if stratify_cot_mode else None
+        if not stratify_waypoints and waypoint_reward == "total":
+            return (total, comps, strata) if stratify_cot_mode else (total, comps)
+        plan = None if waypoint_reward == "total" else sum(weights[c] * comps[c] for c in PLAN_TERMS if weights[c])
+        return total, comps, strata, BlockCredit(meta_action_strata(parsed) if stratify_waypoints else None, plan)
 
     return reward_fn
 
@@ -223,6 +263,15 @@ def run(recipe: GRPORecipe) -> list[dict]:
     if not any(recipe.rewards.weights().values()):
         raise ConfigError("config keys under [rewards]: every reward is switched off or weighted 0, so every "
                           "advantage would be 0 and GRPO would learn nothing")
+    if recipe.waypoint_reward not in ("total", "plan"):
+        raise ConfigError(f"config key 'waypoint_reward' must be 'total' or 'plan', got {recipe.waypoint_reward!r}")
+    if (recipe.stratify_waypoints or recipe.waypoint_reward != "total") and not (recipe.constrain_trajectory
+                                                                                 and recipe.cot):
+        key = "stratify_waypoints" if recipe.stratify_waypoints else "waypoint_reward"
+        raise ConfigError(f"config key '{key}' needs constrain_trajectory = true (the waypoints are the tokens drawn "
+                          "inside the grammar) and cot = true (a CoT before them)")
+    if recipe.waypoint_reward == "plan" and not any(recipe.rewards.weights()[c] for c in PLAN_TERMS):
+        raise ConfigError("config key 'waypoint_reward' = 'plan' needs rewards.trajectory or rewards.collision on")
     samples = read_samples(require(recipe.data.train, "data.train"), check_images=True)
     if recipe.data.limit:
         samples = samples[: recipe.data.limit]
@@ -241,7 +290,8 @@ def run(recipe: GRPORecipe) -> list[dict]:
     given_out_dir = recipe.train.out_dir  # saved as given: a derived one would pin a copied config to this run
     recipe.train.out_dir = given_out_dir or f"{recipe.out}/train"
     grammar = tokenizer_grammar(tok, model.cfg.waypoint_decimals).to(env.device) if recipe.constrain_trajectory else None
-    reward_fn = make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode)
+    reward_fn = make_reward_fn(tok, recipe.rewards, recipe.stratify_cot_mode, recipe.stratify_waypoints,
+                               recipe.waypoint_reward)
     kl_weight_fn = None
     if recipe.mode_kl_weight != 1.0:
         if recipe.mode_kl_weight < 0 or not recipe.cot or recipe.train.beta == 0:
@@ -249,6 +299,11 @@ def run(recipe: GRPORecipe) -> list[dict]:
                               "(train.beta > 0)")
         ids, w = mode_token_ids(tok), recipe.mode_kl_weight
         kl_weight_fn = lambda c_ids, c_mask: mode_kl_weights(c_ids, c_mask, ids, w)  # noqa: E731
+    if recipe.waypoint_kl_weight != 1.0:
+        if recipe.waypoint_kl_weight < 0 or grammar is None or recipe.train.beta == 0:
+            raise ConfigError("config key 'waypoint_kl_weight' must be >= 0, with constrain_trajectory = true (the "
+                              "waypoints are the tokens drawn inside the grammar) and a KL term (train.beta > 0)")
+        kl_weight_fn = waypoint_kl_weights(grammar, recipe.waypoint_kl_weight, kl_weight_fn)
     eval_fn = None
     if recipe.eval_limit < 0:
         raise ConfigError(f"config key 'eval_limit' must be >= 0, got {recipe.eval_limit}")
