@@ -152,9 +152,8 @@ def grpo_train(
     prompts: opaque objects handed to `policy.prepare`; reward_fn(prompts, completions, group_size) ->
     (total [B], {component: [B]}), or (total, components, strata [B] int) to compare each rollout only with its
     group's rollouts of the same stratum (`losses.group_advantages`), or (total, components, strata or None,
-    block_strata [B] int), with a grammar, to compare the tokens drawn inside its block only with the group's rollouts
-    of the same block stratum (`rollout.token_advantages`). ref_policy: the frozen reference (default: a deep copy of
-    the policy at start).
+    `rollout.BlockCredit`), with a grammar, to give the tokens drawn inside its block an advantage of their own
+    (`rollout.token_advantages`). ref_policy: the frozen reference (default: a deep copy of the policy at start).
     grammar: a token automaton (`SamplingParams.grammar`): rollouts are drawn under it, and the policy, old and
     reference log-probs, the ratio and the KL are all those of the masked policies. None: the plain policy.
     With `cfg.grammar_temperature`, every pass uses that temperature on the tokens drawn inside the grammar's block.

@@ -50,7 +50,7 @@ class RolloutBatch:
     ids: torch.Tensor  # [B, Tc] long
     gen_mask: torch.Tensor  # [B, Tc] bool, the generated tokens (what completion_hidden must see)
     loss_mask: torch.Tensor  # [B, Tc] bool, gen_mask minus truncated rows when mask_truncated
-    advantages: torch.Tensor  # [B] float32, or [B, Tc] per token with block strata
+    advantages: torch.Tensor  # [B] float32, or [B, Tc] per token with a BlockCredit
     old_logp: torch.Tensor | None = None  # [B, Tc], only when mu > 1
     ref_logp: torch.Tensor | None = None  # [B, Tc], only when beta > 0
     allowed: torch.Tensor | None = None  # [S, V] bool, with a grammar: the tokens each automaton state allows
@@ -82,7 +82,8 @@ def token_advantages(
     With block strata the block's tokens (drive-r1's waypoints) are compared only with the rollouts of their group
     that chose the same thing before the block (its meta-action): the choice is part of their state, so a baseline
     that conditions on it is still a baseline, and a plan that followed a wrong choice well is not pushed away from
-    it. The tokens before the block keep the group's advantage, so the choice itself is still learnt."""
+    it. With block rewards they are judged only by the terms they can change. The tokens before the block keep the
+    group's advantage of the total, so the choice itself is still learnt."""
     return torch.where(states != 0, block_adv[:, None], adv[:, None]).float()
 
 
