@@ -28,7 +28,7 @@ from drive_r1.recipes.common import (
     write_json,
 )
 from drive_r1.recipes.evaluate import generate_predictions, run_cot_setting
-from grpo_core.dist import init_distributed, shutdown
+from grpo_core.dist import barrier, init_distributed, shutdown
 from rewards import parse_many, points_array
 from rewards.metrics import gt_arrays
 from rewards.rewards import trajectory_distance
@@ -138,5 +138,6 @@ def main(argv: list[str]) -> int:
         })
         print(f"fast-slow: {n_long} long / {len(samples) - n_long} short CoT (threshold {threshold:.3f} m at "
               f"quantile {args.quantile}); wrote {out}")
+    barrier(env, "fast-slow end")  # no rank tears the process group down while rank 0 still writes (as eval does)
     shutdown()
     return 0
