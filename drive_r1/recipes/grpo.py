@@ -123,14 +123,14 @@ def mode_kl_weights(ids: torch.Tensor, gen_mask: torch.Tensor, mode_ids: Sequenc
     return 1.0 + (weight - 1.0) * first.float()
 
 
+META_ACTION_IDS = {pair: i for i, pair in enumerate((a, b) for a in LATERAL for b in LONGITUDINAL)}
+
+
 def meta_action_strata(parsed: Sequence[Parsed]) -> np.ndarray:
-    """[B] int: the (lateral, longitudinal) pair the reasoning states, one id per pair; a row that states none gets
-    an id of its own (-1 - row), so it is compared with no other."""
-    ids = {(a, b): i for i, (a, b) in enumerate((a, b) for a in LATERAL for b in LONGITUDINAL)}
-    out = np.empty(len(parsed), dtype=np.int64)
-    for i, p in enumerate(parsed):
-        out[i] = ids.get(parse_meta_action(p.think), -1 - i)
-    return out
+    """[B] int: the (lateral, longitudinal) pair the reasoning states, one id per pair (META_ACTION_IDS); a row that
+    states none gets an id of its own (-1 - row), so it is compared with no other."""
+    return np.array([META_ACTION_IDS.get(parse_meta_action(p.think), -1 - i) for i, p in enumerate(parsed)],
+                    dtype=np.int64)
 
 
 PLAN_TERMS = ("trajectory", "collision")  # the reward terms the waypoints decide; the rest is fixed before them
