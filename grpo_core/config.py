@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from grpo_core.losses import LOSS_TYPES, SCALE_REWARDS
+from grpo_core.losses import BASELINES, LOSS_TYPES, SCALE_REWARDS
 
 
 @dataclass
@@ -106,6 +106,9 @@ class GRPOConfig(TrainConfig):
     loss_type: str = "grpo"  # grpo | dapo | dr_grpo (see losses.loss_denominator)
     scale_rewards: str = "group"  # group | batch | none (mean-only advantage)
     adv_eps: float = 1e-4  # std floor: A = (r - mean) / (std + adv_eps)
+    # The advantage's baseline: "mean" (GRPO's) or "median" of the group (or of the stratum); the scale stays the std.
+    # Under a median one bad rollout lowers its own advantage without lifting the rest of its group's.
+    baseline: str = "mean"
     drop_zero_std_groups: bool = False  # remove groups with all-equal rewards before the train passes
     mask_truncated: bool = False  # completions that hit max_new_tokens get no loss (still counted, as TRL)
     ref_sync_every: int = 0  # copy the policy into the reference every K steps; 0 = never
@@ -131,6 +134,8 @@ class GRPOConfig(TrainConfig):
             raise ValueError(f"config key 'loss_type' must be one of {LOSS_TYPES}, got {self.loss_type!r}")
         if self.scale_rewards not in SCALE_REWARDS:
             raise ValueError(f"config key 'scale_rewards' must be one of {SCALE_REWARDS}, got {self.scale_rewards!r}")
+        if self.baseline not in BASELINES:
+            raise ValueError(f"config key 'baseline' must be one of {BASELINES}, got {self.baseline!r}")
         for name in ("temperature", "grammar_temperature", "top_p", "beta", "epsilon", "epsilon_high",
                      "log_ratio_clamp", "adv_eps"):
             _finite(self, name)

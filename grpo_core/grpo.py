@@ -157,8 +157,9 @@ def grpo_train(
     grammar: a token automaton (`SamplingParams.grammar`): rollouts are drawn under it, and the policy, old and
     reference log-probs, the ratio and the KL are all those of the masked policies. None: the plain policy.
     With `cfg.grammar_temperature`, every pass uses that temperature on the tokens drawn inside the grammar's block.
-    kl_weight_fn(ids [B, Tc], gen_mask [B, Tc]) -> [B, Tc] float: a per-token weight on the KL term (beta * w * k3),
-    computed once per rollout. drive-r1 weighs up the token that chooses the CoT mode. None: 1 everywhere.
+    kl_weight_fn(ids [B, Tc], gen_mask [B, Tc], states [B, Tc] or None) -> [B, Tc] float: a per-token weight on the
+    KL term (beta * w * k3), computed once per rollout; `states` are the grammar's (None without one). drive-r1 weighs
+    up the token that chooses the CoT mode, and may weigh the waypoints (state != 0). None: 1 everywhere.
     eval_fn(policy) -> {name: float}: a held-out check, run under no_grad in eval mode (and the step's autocast)
     before the first step, every `cfg.eval_every` steps and after the last; it must return the same values on every
     rank (reduce inside it). Its records go to OUT_DIR/eval.jsonl with the step and `perf/eval_s`. Off when

@@ -15,6 +15,7 @@ import torch
 
 LOSS_TYPES = ("grpo", "dapo", "dr_grpo")
 SCALE_REWARDS = ("group", "batch", "none")
+BASELINES = ("mean", "median")
 
 
 def same_stratum(strata: torch.Tensor, group_size: int) -> torch.Tensor:
@@ -31,6 +32,7 @@ def group_advantages(
     eps: float = 1e-4,
     batch_std: float | None = None,
     strata: torch.Tensor | None = None,  # [B] int, optional
+    baseline: str = "mean",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Group-relative advantages A = (r - mean_G) / (std_G + eps) and the zero-variance flag of each group.
 
@@ -47,11 +49,16 @@ def group_advantages(
       token also carries a choice inside it, rewarding the better choice still raises that stratum's share: the
       log-sum-exp of its openings rises (tests/test_strata_branch.py). drive-r1 passes the CoT mode here, and each
       mode opens with its own label (`data.cot.short_cot`).
+    - `baseline`: "mean" (GRPO's), or "median": the group's (or the stratum's) median, the mean of the two middle
+      rewards where the count is even. One bad rollout then lowers its own advantage and not the baseline, so it
+      does not lift every other rollout of its group; the advantages no longer sum to zero. The scale is the same std.
 
     Returns (advantages [B] float32, zero_std [B // group_size] bool).
     """
     if scale not in SCALE_REWARDS:
         raise ValueError(f"scale_rewards must be one of {SCALE_REWARDS}, got {scale!r}")
+    if baseline not in BASELINES:
+        raise ValueError(f"baseline must be one of {BASELINES}, got {baseline!r}")
     if group_size < 2:
         raise ValueError(f"group_size must be >= 2 for group-relative advantages, got {group_size}")
     if rewards.ndim != 1 or rewards.numel() % group_size:
@@ -60,15 +67,19 @@ def group_advantages(
     zero_std = r.amax(dim=1) == r.amin(dim=1)  # [P]
     alone = torch.zeros_like(r, dtype=torch.bool)  # [P, G]
     if strata is None:
-        mean = r.mean(dim=1, keepdim=True)  # [P, 1]
+        base = r.mean(dim=1, keepdim=True) if baseline == "mean" else r.quantile(0.5, dim=1, keepdim=True)  # [P, 1]
     else:
         if strata.shape != rewards.shape:
             raise ValueError(f"strata must be [{rewards.numel()}] like rewards, got shape {tuple(strata.shape)}")
         same = same_stratum(strata.to(r.device), group_size)  # [P, G, G]
         n_same = same.sum(dim=2)  # [P, G], >= 1
-        mean = (same @ r[:, :, None]).squeeze(2) / n_same  # [P, G]: each row's stratum mean
+        if baseline == "mean":
+            base = (same @ r[:, :, None]).squeeze(2) / n_same  # [P, G]: each row's stratum mean
+        else:  # row i's stratum as a row of G with the other strata's rewards NaN -> [P, G]: each row's stratum median
+            members = torch.where(same.bool(), r[:, None, :], torch.full_like(same, float("nan")))  # [P, G, G]
+            base = members.nanquantile(0.5, dim=2)
         alone = n_same == 1
-    centred = r - mean  # [P, G]
+    centred = r - base  # [P, G]
     if scale == "group":
         adv = centred / (r.std(dim=1, keepdim=True) + eps)
     elif scale == "batch":

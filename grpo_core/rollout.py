@@ -35,8 +35,8 @@ class BlockCredit:
     meta-action the reasoning reached), so that the choice made before the block is part of their baseline.
     rewards [B]: judge them by this reward instead of the total (drive-r1: the terms the waypoints decide). A reward
     term fixed before the block is the same whatever the block's tokens are; in their advantage it is noise.
-    Either may be None (the group, the total). Normalised as the total is (`scale_rewards`), by its own spread; with
-    scale_rewards = "batch", block rewards by this rank's batch's std."""
+    Either may be None (the group, the total). Normalised as the total is (`scale_rewards`), by its own spread (with
+    scale_rewards = "batch", block rewards by their std over the global batch)."""
 
     strata: Any = None
     rewards: Any = None
@@ -70,6 +70,13 @@ def _as_strata(x: Any, n: int, what: str) -> torch.Tensor:
     if t.shape != (n,):
         raise ValueError(f"reward_fn returned {what} of shape {tuple(t.shape)}; expected [{n}]")
     return t
+
+
+def global_std(env: DistEnv, values: torch.Tensor) -> float:
+    """[B] float on this rank -> the Bessel-corrected std of every rank's values, from exact cross-rank sums."""
+    r = reduce_sums(env, {"n": values.numel(), "s": values.sum().item(), "sq": (values * values).sum().item()})
+    mean = r["s"] / r["n"]
+    return max((r["sq"] - r["n"] * mean * mean) / max(r["n"] - 1, 1), 0.0) ** 0.5
 
 
 def token_advantages(
@@ -137,7 +144,8 @@ def rollout(
     """Sample, score and compute advantages for this rank's prompts. Adds reward/length metrics to `sums`.
     grammar: a token automaton (`SamplingParams.grammar`) the rollout is sampled under; the batch keeps each
     token's state, so that every later log-prob pass masks it the same way.
-    kl_weight_fn(ids [B, Tc], gen_mask [B, Tc]) -> [B, Tc]: each kept row's per-token weight on the KL term."""
+    kl_weight_fn(ids [B, Tc], gen_mask [B, Tc], states [B, Tc] or None) -> [B, Tc]: each kept row's per-token weight
+    on the KL term; `states` are the grammar's (None without one)."""
     g = cfg.group_size
     device = local(policy.output_embedding()).device
     gen = torch.Generator(device=device).manual_seed(rank_seed(cfg.seed, step, env.rank))
@@ -175,15 +183,14 @@ def rollout(
     for name in sorted(components):
         sums.add_values(f"reward/{name}", _as_rewards(components[name], n, f"component {name!r}"))
 
-    batch_std = None
-    if cfg.scale_rewards == "batch":  # one std over the global batch, from exact cross-rank sums
-        r = reduce_sums(env, {"n": n, "s": rewards.sum().item(), "sq": (rewards * rewards).sum().item()})
-        mean = r["s"] / r["n"]
-        batch_std = max((r["sq"] - r["n"] * mean * mean) / max(r["n"] - 1, 1), 0.0) ** 0.5
-    adv, zero_std = group_advantages(rewards, g, cfg.scale_rewards, cfg.adv_eps, batch_std, strata)
+    batch_std = global_std(env, rewards) if cfg.scale_rewards == "batch" else None
+    adv, zero_std = group_advantages(rewards, g, cfg.scale_rewards, cfg.adv_eps, batch_std, strata, cfg.baseline)
     if block is not None:
+        block_std = batch_std
+        if block_rewards is not None and cfg.scale_rewards == "batch":
+            block_std = global_std(env, block_rewards)
         block_adv, _ = group_advantages(rewards if block_rewards is None else block_rewards, g, cfg.scale_rewards,
-                                        cfg.adv_eps, batch_std if block_rewards is None else None, block_strata)
+                                        cfg.adv_eps, block_std, block_strata, cfg.baseline)
         if block_strata is not None:
             sums.add("rows/block_alone", (same_stratum(block_strata, g).sum(2) == 1).sum().item())
     sums.add("groups/zero_std", zero_std.sum().item())
@@ -213,7 +220,7 @@ def rollout(
         adv = adv.index_select(0, keep).to(device)
     kl_weight = None
     if kl_weight_fn is not None:
-        kl_weight = torch.as_tensor(kl_weight_fn(ids, gen_mask), dtype=torch.float32, device=device)
+        kl_weight = torch.as_tensor(kl_weight_fn(ids, gen_mask, states), dtype=torch.float32, device=device)
         if kl_weight.shape != ids.shape:
             raise ValueError(f"kl_weight_fn returned shape {tuple(kl_weight.shape)}; expected {tuple(ids.shape)} "
                              "(one weight per completion token)")

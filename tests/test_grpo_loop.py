@@ -156,11 +156,11 @@ def test_kl_weight_fn_holds_its_tokens_to_the_reference_and_a_wrong_shape_is_a_c
                        kl_weight_fn=fn)
         return h[-1]["train/kl"]
     plain = kl_after(None)
-    held = kl_after(lambda ids, mask: torch.full(ids.shape, 50.0))
+    held = kl_after(lambda ids, mask, states: torch.full(ids.shape, 50.0))
     assert held < 0.5 * plain, (held, plain)
     with pytest.raises(ValueError, match="kl_weight_fn returned shape"):
         grpo_train(ToyPolicy(), PROMPTS, even_share, _cfg(steps=1), env=DistEnv(),
-                   kl_weight_fn=lambda ids, mask: torch.ones(ids.shape[0]))
+                   kl_weight_fn=lambda ids, mask, states: torch.ones(ids.shape[0]))
 
 
 def test_strata_metrics_count_lone_rows_and_mixed_groups():
@@ -260,6 +260,71 @@ def test_block_rewards_judge_the_block_tokens_and_strata_alone_judge_by_the_tota
     assert opened.any() and (~opened).any()
     expect = torch.where(opened, adv(seen["low"])[:, None], adv(seen["r"])[:, None])
     assert torch.allclose(b.advantages.double(), expect, atol=1e-5)
+
+
+def test_median_baseline_reaches_the_rollouts_advantages():
+    """cfg.baseline = "median": each row's advantage is (r - the group's median) / (its std + eps), here against
+    the rewards the reward function saw, with the median taken by sorting."""
+    from grpo_core.metrics import Sums
+    from grpo_core.rollout import rollout
+
+    policy = ToyPolicy()
+    seen = {}
+
+    def fn(prompts, comp, g):
+        r, _ = even_share(prompts, comp, g)
+        seen["r"] = r.double()
+        return r, {"even": r}
+
+    torch.manual_seed(2)
+    b = rollout(DistEnv(), policy, policy.prepare(PROMPTS[:4]), PROMPTS[:4], fn,
+                _cfg(max_new_tokens=8, baseline="median"), 0, Sums())
+    expect = []
+    for grp in seen["r"].view(-1, 4).tolist():
+        lo, hi = sorted(grp)[1:3]
+        std = torch.tensor(grp).std().item()
+        expect += [0.0 if std == 0 else (x - (lo + hi) / 2) / (std + 1e-4) for x in grp]
+    mean_baseline = [x - sum(grp) / 4 for grp in seen["r"].view(-1, 4).tolist() for x in grp]
+    assert any(abs(e) > 1e-3 for e in expect) and expect != pytest.approx(mean_baseline, abs=1e-3)
+    assert b.advantages.double().tolist() == pytest.approx(expect, abs=1e-5)
+    with pytest.raises(ValueError, match="config key 'baseline' must be one of"):
+        from_dict(GRPOConfig, {"baseline": "mode"})
+
+
+def test_batch_scaled_block_rewards_use_the_global_batchs_std(monkeypatch):
+    """scale_rewards = "batch": the block rewards are divided by their std over every rank's rows. A second rank is
+    stood in for by reduce_sums, which adds its sums (4 rows worth of rewards 0 and 1)."""
+    import grpo_core.rollout as ro
+    from grpo_core.metrics import Sums
+    from grpo_core.rollout import BlockCredit, rollout
+
+    other = [0.0, 1.0, 0.0, 1.0]
+
+    def two_ranks(env, sums):
+        return {"n": sums["n"] + len(other), "s": sums["s"] + sum(other), "sq": sums["sq"] + sum(x * x for x in other)}
+    monkeypatch.setattr(ro, "reduce_sums", two_ranks)
+    policy = ToyPolicy()
+    seen = {}
+
+    def fn(prompts, comp, g):
+        r, _ = even_share(prompts, comp, g)
+        low = (comp.ids < 16).float().mean(1)
+        seen.update(ids=comp.ids.clone(), low=low.double())
+        return r, {"even": r}, None, BlockCredit(rewards=low)
+
+    torch.manual_seed(1)
+    b = rollout(DistEnv(), policy, policy.prepare(PROMPTS[:4]), PROMPTS[:4], fn,
+                _cfg(max_new_tokens=8, scale_rewards="batch"), 0, Sums(), _open_grammar(policy.cfg.vocab_size))
+    low = seen["low"]
+    std = torch.cat([low, torch.tensor(other, dtype=torch.float64)]).std().item()
+    assert abs(std - low.std().item()) > 1e-3  # the two ranks' std is not this rank's alone
+    g = low.view(-1, 4)
+    block = ((g - g.mean(1, keepdim=True)) / (std + 1e-4))
+    block = torch.where((g.amax(1) == g.amin(1))[:, None], torch.zeros_like(block), block).reshape(-1)
+    ids = seen["ids"]
+    opened = (torch.cumsum((ids == OPEN).long(), 1) - (ids == OPEN).long()) > 0
+    assert opened.any()
+    assert torch.allclose(b.advantages.double()[opened], block[:, None].expand_as(ids)[opened], atol=1e-5)
 
 
 def test_block_credit_without_a_grammar_or_of_the_wrong_shape_are_clear_errors():

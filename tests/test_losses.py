@@ -77,6 +77,28 @@ def test_group_advantages_strata_one_stratum_is_plain_grpo_and_groups_are_separa
         group_advantages(r, 4, strata=torch.zeros(4, dtype=torch.long))
 
 
+def test_group_advantages_median_baseline_hand_values():
+    # group 1 [1, 1, 1, -5]: median 1 -> the bad rollout alone is pushed down (a mean baseline, -0.5, would lift the
+    # other three by 1.5 each). group 2 [1, 2, 3, 10]: even count -> the mean of the two middle ones, 2.5.
+    # Scale: each group's Bessel std, as with the mean.
+    r = torch.tensor([1.0, 1.0, 1.0, -5.0, 1.0, 2.0, 3.0, 10.0])
+    adv, zero = group_advantages(r, 4, scale="group", eps=0.0, baseline="median")
+    s1, s2 = math.sqrt(27 / 3), math.sqrt(50 / 3)  # squared deviations from the means -0.5 and 4: 4 * 2.25 + 30.25; 50
+    assert adv.tolist() == pytest.approx([0, 0, 0, -6 / s1, -1.5 / s2, -0.5 / s2, 0.5 / s2, 7.5 / s2], abs=1e-6)
+    assert not zero.any()
+    odd, _ = group_advantages(torch.tensor([0.0, 1.0, 5.0]), 3, scale="none", baseline="median")  # median 1
+    assert odd.tolist() == pytest.approx([-1.0, 0.0, 4.0])
+    # with strata: each row's stratum median. [a, a, a, b, b, c]: a = [1, 2, 9] -> 2, b = [4, 5] -> 4.5, c alone -> 0
+    r = torch.tensor([1.0, 2.0, 9.0, 4.0, 5.0, 3.0])
+    adv, _ = group_advantages(r, 6, scale="none", strata=torch.tensor([0, 0, 0, 1, 1, 2]), baseline="median")
+    assert adv.tolist() == pytest.approx([-1.0, 0.0, 7.0, -0.5, 0.5, 0.0])
+    # a group whose rewards are all equal still gets exactly 0
+    flat, zero = group_advantages(torch.full((4,), 0.3), 4, baseline="median")
+    assert (flat == 0).all() and zero.all()
+    with pytest.raises(ValueError, match="baseline must be one of"):
+        group_advantages(r, 6, baseline="mode")
+
+
 def test_group_advantages_rejects_bad_shapes():
     with pytest.raises(ValueError, match="group_size"):
         group_advantages(torch.ones(4), 1)

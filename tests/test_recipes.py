@@ -390,9 +390,10 @@ def test_waypoint_kl_weights_weigh_the_tokens_inside_the_grammar():
     grammar = TokenGrammar(torch.ones(2, 10, dtype=torch.bool), step)
     ids = torch.tensor([[1, 7, 3, 4], [1, 2, 3, 4]])
     mask = torch.ones(2, 4, dtype=torch.bool)
-    assert waypoint_kl_weights(grammar, 30.0)(ids, mask).tolist() == [[1, 1, 30, 30], [1, 1, 1, 1]]
-    then = lambda i, m: torch.full(i.shape, 2.0)  # noqa: E731  (e.g. the mode token's weights)
-    assert waypoint_kl_weights(grammar, 30.0, then)(ids, mask).tolist() == [[2, 2, 60, 60], [2, 2, 2, 2]]
+    states = grammar.states(ids)
+    assert waypoint_kl_weights(30.0)(ids, mask, states).tolist() == [[1, 1, 30, 30], [1, 1, 1, 1]]
+    then = lambda i, m, s: torch.full(i.shape, 2.0)  # noqa: E731  (e.g. the mode token's weights)
+    assert waypoint_kl_weights(30.0, then)(ids, mask, states).tolist() == [[2, 2, 60, 60], [2, 2, 2, 2]]
 
 
 @pytest.mark.parametrize("bad, key", [

@@ -136,11 +136,11 @@ def meta_action_strata(parsed: Sequence[Parsed]) -> np.ndarray:
 PLAN_TERMS = ("trajectory", "collision")  # the reward terms the waypoints decide; the rest is fixed before them
 
 
-def waypoint_kl_weights(grammar, weight: float, then=None):
+def waypoint_kl_weights(weight: float, then=None):
     """kl_weight_fn: `weight` on each token drawn inside the grammar (state != 0), 1 elsewhere; times `then`'s."""
-    def fn(ids: torch.Tensor, gen_mask: torch.Tensor) -> torch.Tensor:
-        w = torch.where(grammar.states(ids) != 0, weight, 1.0)
-        return w if then is None else w * then(ids, gen_mask)
+    def fn(ids: torch.Tensor, gen_mask: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        w = torch.where(states != 0, weight, 1.0)
+        return w if then is None else w * then(ids, gen_mask, states)
     return fn
 
 
@@ -298,12 +298,12 @@ def run(recipe: GRPORecipe) -> list[dict]:
             raise ConfigError("config key 'mode_kl_weight' must be >= 0, for a CoT policy (cot = true) with a KL term "
                               "(train.beta > 0)")
         ids, w = mode_token_ids(tok), recipe.mode_kl_weight
-        kl_weight_fn = lambda c_ids, c_mask: mode_kl_weights(c_ids, c_mask, ids, w)  # noqa: E731
+        kl_weight_fn = lambda c_ids, c_mask, _states: mode_kl_weights(c_ids, c_mask, ids, w)  # noqa: E731
     if recipe.waypoint_kl_weight != 1.0:
         if recipe.waypoint_kl_weight < 0 or grammar is None or recipe.train.beta == 0:
             raise ConfigError("config key 'waypoint_kl_weight' must be >= 0, with constrain_trajectory = true (the "
                               "waypoints are the tokens drawn inside the grammar) and a KL term (train.beta > 0)")
-        kl_weight_fn = waypoint_kl_weights(grammar, recipe.waypoint_kl_weight, kl_weight_fn)
+        kl_weight_fn = waypoint_kl_weights(recipe.waypoint_kl_weight, kl_weight_fn)
     eval_fn = None
     if recipe.eval_limit < 0:
         raise ConfigError(f"config key 'eval_limit' must be >= 0, got {recipe.eval_limit}")
