@@ -382,15 +382,10 @@ def test_waypoint_credit_of_the_reward_fn_is_the_meta_action_and_the_plan_terms(
 
 def test_waypoint_kl_weights_weigh_the_tokens_inside_the_grammar():
     from drive_r1.recipes.grpo import waypoint_kl_weights
-    from vlm.grammar import TokenGrammar
 
-    step = torch.zeros(2, 10, dtype=torch.int16)
-    step[0, 7] = 1  # token 7 opens the block, which runs to the end
-    step[1] = 1
-    grammar = TokenGrammar(torch.ones(2, 10, dtype=torch.bool), step)
     ids = torch.tensor([[1, 7, 3, 4], [1, 2, 3, 4]])
     mask = torch.ones(2, 4, dtype=torch.bool)
-    states = grammar.states(ids)
+    states = torch.tensor([[0, 0, 1, 1], [0, 0, 0, 0]])  # row 0's block opens after token 7 (the rollout's states)
     assert waypoint_kl_weights(30.0)(ids, mask, states).tolist() == [[1, 1, 30, 30], [1, 1, 1, 1]]
     then = lambda i, m, s: torch.full(i.shape, 2.0)  # noqa: E731  (e.g. the mode token's weights)
     assert waypoint_kl_weights(30.0, then)(ids, mask, states).tolist() == [[2, 2, 60, 60], [2, 2, 2, 2]]
