@@ -1,5 +1,5 @@
 """Our Qwen2 against transformers' on a random tiny checkpoint: loading, padded logits, greedy generation, and
-KV-cache decoding against a full recompute."""
+KV-cache decoding against a full recompute; the grouped decoding attention against SDPA over every row's copy."""
 
 from __future__ import annotations
 
@@ -7,10 +7,11 @@ import json
 
 import pytest
 import torch
+import torch.nn.functional as F
 from vlm_testlib import hf_qwen2_dir
 
 from vlm import VLMPrompt, load_model, load_pretrained
-from vlm.qwen2 import StaticKV
+from vlm.qwen2 import GroupKV, grouped_decode_attention
 from vlm.sampler import SamplingParams, left_pad, left_padded_positions
 
 
@@ -57,25 +58,58 @@ def test_greedy_32_tokens_match_hf_generate(hf_dir):
 
 
 def test_kv_cache_decode_equals_full_recompute(hf_dir):
+    """Two prompts of different lengths, three rows each, every row sampling its own tokens: each step's logits from
+    the GroupKV cache (each prompt's K/V once) equal a full forward over that row's whole sequence."""
     d, _, tok = hf_dir
     lm = load_model(d).language_model
-    prompts = _prompts(tok)[:2]
-    ids, valid = left_pad(prompts, tok.pad_id)
-    b, length = ids.shape
-    steps = 12
-    cache = StaticKV.empty(lm.cfg, b, length + steps, ids.device, torch.float32)
+    ids, valid = left_pad(_prompts(tok)[:2], tok.pad_id)
+    group, steps = 3, 12
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        h, _ = lm.model(lm.model.embed_tokens(ids), left_padded_positions(valid), valid, cache, 0)
-        seq, seq_valid = ids, valid
+        h, kvs = lm.model(lm.model.embed_tokens(ids), left_padded_positions(valid), valid)
+        cache = GroupKV.for_prompts(kvs, valid, group, steps)
+        assert cache.prefix_k[0].shape[0] == 2 and cache.k[0].shape[:3] == (2 * group, kvs[0][0].shape[1], steps)
+        seq, seq_valid = ids.repeat_interleave(group, 0), valid.repeat_interleave(group, 0)
+        cached = lm.lm_head(h[:, -1]).repeat_interleave(group, 0)
         for t in range(steps):
-            cached = lm.lm_head(h[:, -1])
             full = lm.lm_head(lm.model(lm.model.embed_tokens(seq), left_padded_positions(seq_valid), seq_valid)[0][:, -1])
             assert (cached - full).abs().max().item() < 1e-5, t
-            nxt = torch.multinomial(cached.softmax(-1), 1, generator=gen)  # sampled, so positions vary
+            nxt = torch.multinomial(cached.softmax(-1), 1, generator=gen)  # sampled, so a group's rows differ
             seq = torch.cat((seq, nxt), 1)
-            seq_valid = torch.cat((seq_valid, torch.ones(b, 1, dtype=torch.bool)), 1)
-            h, _ = lm.model(lm.model.embed_tokens(nxt), valid.sum(-1, keepdim=True) + t, seq_valid, cache, length + t)
+            seq_valid = torch.cat((seq_valid, torch.ones(len(seq), 1, dtype=torch.bool)), 1)
+            pos = valid.sum(-1, keepdim=True).repeat_interleave(group, 0) + t
+            h, _ = lm.model(lm.model.embed_tokens(nxt), pos, None, cache, t)
+            cached = lm.lm_head(h[:, -1])
+    assert len({tuple(r) for r in seq[:group, ids.shape[1]:].tolist()}) > 1  # one prompt's rows wrote different text
+
+
+@pytest.mark.parametrize("n_heads,n_kv,p,group", [(4, 2, 3, 4), (3, 3, 3, 4), (8, 1, 3, 4), (4, 2, 1, 4), (4, 2, 3, 1),
+                                                  (4, 2, 1, 1)],
+                         ids=["gqa", "mha", "mqa", "one-prompt", "group-1", "one-row"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_grouped_decode_attention_equals_sdpa_over_each_rows_copy(n_heads, n_kv, p, group, dtype):
+    """Against PyTorch's SDPA on the cache as every row would hold it: its prompt's K/V copied in, left padding
+    masked, then its own tokens. Both in fp32 (tight) and bf16 (to bf16's rounding, against the fp32 reference)."""
+    g = torch.Generator().manual_seed(0)
+    length, own, d = 9, 5, 16
+    b = p * group
+    q = torch.randn(b, n_heads, 1, d, generator=g)
+    pk, pv = torch.randn(p, n_kv, length, d, generator=g), torch.randn(p, n_kv, length, d, generator=g)
+    k, v = torch.randn(b, n_kv, own, d, generator=g), torch.randn(b, n_kv, own, d, generator=g)
+    valid = torch.ones(p, length, dtype=torch.bool)
+    valid[0, :4], valid[-1, :1] = False, False  # left padding
+    keys = torch.cat((pk.repeat_interleave(group, 0), k), 2).repeat_interleave(n_heads // n_kv, 1)
+    vals = torch.cat((pv.repeat_interleave(group, 0), v), 2).repeat_interleave(n_heads // n_kv, 1)
+    mask = torch.cat((valid.repeat_interleave(group, 0), torch.ones(b, own, dtype=torch.bool)), 1)[:, None, None]
+    ref = F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask)  # [B, Hq, 1, D]
+    bias = torch.zeros(p, length).masked_fill(~valid, float("-inf"))[:, None, None]
+    got = grouped_decode_attention(q.to(dtype), pk.to(dtype), pv.to(dtype), bias, k.to(dtype), v.to(dtype), group)
+    assert got.shape == ref.shape and got.dtype == dtype
+    err = (got.float() - ref).abs().max().item()
+    assert err < (1e-6 if dtype == torch.float32 else 3e-2), err
+    # the padding is really masked: unmasking it moves the first prompt's rows
+    loose = F.scaled_dot_product_attention(q, keys, vals)
+    assert (loose[:group] - ref[:group]).abs().max() > 0.05
 
 
 def test_tied_checkpoint_loads_and_matches(tmp_path):

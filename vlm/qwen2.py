@@ -5,14 +5,16 @@ own projections, names and RoPE, and share the attention core (`attend`) and the
 RMSNorm, RoPE (theta configurable), grouped-query attention through SDPA, SwiGLU MLP, optional q/k/v bias,
 tied or untied head. One forward serves three callers:
   * a plain full-sequence forward (`kv=None`);
-  * decoding into a preallocated cache (`kv=StaticKV`, written in place at `cache_pos`, no grad);
+  * decoding G completions per prompt into a preallocated cache (`kv=GroupKV`, no grad): each prompt's prefilled
+    K/V is kept once and read once per step for all its G rows (`grouped_decode_attention`), and only the rows'
+    own tokens are cached per row, written in place at `cache_pos`;
   * continuing after a computed prefix (`kv=list of (k, v)`; concatenation, so grad flows into the prefix).
 Rows may have different lengths: the caller passes per-row `positions` and a boolean `key_valid` over the keys.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any, ClassVar, Sequence
 
 import torch
@@ -98,23 +100,72 @@ def hf_sizes(cfg: dict[str, Any]) -> dict[str, int]:
 
 
 @dataclass
-class StaticKV:
-    """Preallocated cache, one (k, v) pair per layer, each [B, Hkv, Tmax, D]; written in place."""
+class GroupKV:
+    """Decoding cache for `group` completions of each of P prompts (row p*group+g belongs to prompt p).
 
-    k: list[torch.Tensor] = field(default_factory=list)
-    v: list[torch.Tensor] = field(default_factory=list)
+    The prompts' prefilled K/V are held once per prompt ([P, Hkv, L, D] per layer, contiguous, never copied per row),
+    with `prefix_bias` [P, 1, 1, L] (0 on a real token, -inf on padding); each row's own tokens go into `k` / `v`
+    ([B, Hkv, Tnew, D] per layer, B = P*group), written in place at slot `cache_pos` = the decoding step. Against a
+    cache holding every row's copy of its prompt, this one is about `group` times smaller and a decoding step
+    reads each prompt's keys once instead of `group` times: decoding attention is bound by those reads (BENCHMARKS.md,
+    "Generation")."""
+
+    prefix_k: list[torch.Tensor]
+    prefix_v: list[torch.Tensor]
+    prefix_bias: torch.Tensor
+    k: list[torch.Tensor]
+    v: list[torch.Tensor]
+    group: int
 
     @classmethod
-    def empty(cls, cfg: Qwen2Config, batch: int, max_len: int, device, dtype) -> StaticKV:
-        shape = (batch, cfg.num_key_value_heads, max_len, cfg.head_dim)
-        n = cfg.num_hidden_layers
-        return cls(
-            [torch.zeros(shape, device=device, dtype=dtype) for _ in range(n)],
-            [torch.zeros(shape, device=device, dtype=dtype) for _ in range(n)],
-        )
+    def for_prompts(cls, kvs: Sequence[tuple[torch.Tensor, torch.Tensor]], valid: torch.Tensor, group: int,
+                    max_new: int) -> GroupKV:
+        """kvs: each layer's prefilled (k, v) [P, Hkv, L, D]; valid [P, L] bool, which key slots hold a real token
+        (each prompt has at least one); room for `max_new` tokens per row."""
+        k0 = kvs[0][0]
+        p, n_kv, _, d = k0.shape
+        shape = (p * group, n_kv, max_new, d)
+        bias = torch.zeros(valid.shape, dtype=torch.float32, device=valid.device).masked_fill(~valid, float("-inf"))
+        # contiguous once here, else every step's matmul would copy a prefill's [B, T, Hkv, D]-strided K/V
+        return cls([k.contiguous() for k, _ in kvs], [v.contiguous() for _, v in kvs], bias[:, None, None],
+                   [k0.new_zeros(shape) for _ in kvs], [k0.new_zeros(shape) for _ in kvs], group)
 
-    def index_rows(self, rows: torch.Tensor) -> StaticKV:
-        return StaticKV([k.index_select(0, rows) for k in self.k], [v.index_select(0, rows) for v in self.v])
+
+def _rows(x: torch.Tensor, group: int) -> torch.Tensor:
+    """[P, Hkv, G*r, X] (a prompt's G rows' r query heads side by side) -> [P*G, Hkv, r, X]."""
+    p, n_kv, gr, n = x.shape
+    return x.view(p, n_kv, group, gr // group, n).transpose(1, 2).reshape(p * group, n_kv, gr // group, n)
+
+
+def _groups(x: torch.Tensor, group: int) -> torch.Tensor:
+    """[P*G, Hkv, r, X] -> [P, Hkv, G*r, X], the inverse of `_rows`."""
+    b, n_kv, r, n = x.shape
+    return x.view(b // group, group, n_kv, r, n).transpose(1, 2).reshape(b // group, n_kv, group * r, n)
+
+
+def grouped_decode_attention(q: torch.Tensor, prefix_k: torch.Tensor, prefix_v: torch.Tensor,
+                             prefix_bias: torch.Tensor, k: torch.Tensor, v: torch.Tensor, group: int) -> torch.Tensor:
+    """One decoding step's attention for `group` rows per prompt, over their prompt's keys and their own.
+
+    q [B, Hq, 1, D] (after RoPE; B = P*group, row p*group+g of prompt p); prefix_k / prefix_v [P, Hkv, L, D], one
+    per prompt; prefix_bias [P, 1, 1, L] float (0 or -inf); k / v [B, Hkv, T, D], each row's own tokens, all
+    visible. Hq = Hkv * r: query head h reads kv head h // r. -> [B, Hq, 1, D], softmax(q k^T / sqrt(D)) v over the
+    L + T keys. The prompt part runs as one matmul per prompt with all its rows' queries stacked, so its keys are
+    read once; the two parts' softmax terms are combined with a shared running max. Scores and the softmax sums
+    are fp32 (as HF's eager attention), the two value products run in the inputs' dtype."""
+    b, n_heads, _, d = q.shape
+    n_kv = k.shape[1]
+    r, scale = n_heads // n_kv, d ** -0.5
+    q = q.reshape(b, n_kv, r, d)  # [B, Hkv, r, D]
+    s_pre = torch.matmul(_groups(q, group), prefix_k.transpose(-1, -2)).float() * scale + prefix_bias  # [P,Hkv,G*r,L]
+    s_own = torch.matmul(q, k.transpose(-1, -2)).float() * scale  # [B, Hkv, r, T]
+    m = torch.maximum(_rows(s_pre.amax(-1, keepdim=True), group), s_own.amax(-1, keepdim=True))  # [B, Hkv, r, 1]
+    e_pre = (s_pre - _groups(m, group)).exp()  # [P, Hkv, G*r, L]
+    e_own = (s_own - m).exp()  # [B, Hkv, r, T]
+    den = _rows(e_pre.sum(-1, keepdim=True), group) + e_own.sum(-1, keepdim=True)  # [B, Hkv, r, 1]
+    out = _rows(torch.matmul(e_pre.to(prefix_v.dtype), prefix_v), group).float() \
+        + torch.matmul(e_own.to(v.dtype), v).float()  # [B, Hkv, r, D]
+    return (out / den).to(q.dtype).reshape(b, n_heads, 1, d)
 
 
 class RMSNorm(nn.Module):
@@ -159,17 +210,22 @@ def attend(q, k, v, cos, sin, mask, kv, layer: int, cache_pos: int) -> tuple[tor
     """The attention core every decoder here shares, after its own projections.
 
     q [B, Hq, T, D], k and v [B, Hkv, T, D], before RoPE -> (out [B, T, Hq*D], the layer's full k and v). The new k
-    and v go into the StaticKV at `cache_pos`, or after the prefix list's (k, v), or stand alone (kv None).
+    and v go after the prefix list's (k, v), or stand alone (kv None); with a GroupKV (one decoding step, T = 1)
+    into its rows' own slot `cache_pos`, and the k and v returned are then the new ones.
     """
     b, n_heads, t, d = q.shape
     n_kv = k.shape[1]
     q = q * cos + _rotate_half(q) * sin
     k = k * cos + _rotate_half(k) * sin
-    if isinstance(kv, StaticKV):
-        kv.k[layer][:, :, cache_pos : cache_pos + t] = k
-        kv.v[layer][:, :, cache_pos : cache_pos + t] = v
-        k, v = kv.k[layer][:, :, : cache_pos + t], kv.v[layer][:, :, : cache_pos + t]
-    elif kv is not None:
+    if isinstance(kv, GroupKV):
+        if t != 1:
+            raise ValueError(f"a GroupKV cache decodes one token per row at a time, got {t}")
+        kv.k[layer][:, :, cache_pos] = k[:, :, 0]
+        kv.v[layer][:, :, cache_pos] = v[:, :, 0]
+        out = grouped_decode_attention(q, kv.prefix_k[layer], kv.prefix_v[layer], kv.prefix_bias,
+                                       kv.k[layer][:, :, : cache_pos + 1], kv.v[layer][:, :, : cache_pos + 1], kv.group)
+        return out.transpose(1, 2).reshape(b, 1, -1), k, v
+    if kv is not None:
         pk, pv = kv[layer]
         k, v = torch.cat((pk, k), dim=2), torch.cat((pv, v), dim=2)
     if t == 1 and n_heads != n_kv:
@@ -251,23 +307,28 @@ class Qwen2Model(nn.Module):
         self,
         embeds: torch.Tensor,
         positions: torch.Tensor,
-        key_valid: torch.Tensor,
-        kv: StaticKV | list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+        key_valid: torch.Tensor | None,
+        kv: GroupKV | list[tuple[torch.Tensor, torch.Tensor]] | None = None,
         cache_pos: int = 0,
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         """embeds [B, T, H]; positions [B, T] (RoPE position of each row's token); key_valid [B, Tk] over all key
         slots seen by this call (cache/prefix slots, then these T). Queries occupy slots cache_pos .. cache_pos+T-1
-        (with a prefix list, cache_pos must equal the prefix length).
+        (with a prefix list, cache_pos must equal the prefix length). With a GroupKV, key_valid is None (the cache
+        holds its prompts' key mask, and each row sees all its own tokens) and cache_pos is the decoding step.
 
         Returns the final-normed hidden states [B, T, H] and each layer's full (k, v) [B, Hkv, Tk, D].
         """
         t = embeds.shape[1]
-        if key_valid.shape[1] != cache_pos + t:
-            raise ValueError(f"key_valid covers {key_valid.shape[1]} slots, expected cache_pos+T = {cache_pos + t}")
         cos, sin = self.rope(positions, embeds.dtype)
-        mask = attention_mask(key_valid, torch.arange(cache_pos, cache_pos + t, device=embeds.device))
+        if isinstance(kv, GroupKV):
+            mask = None
+        else:
+            if key_valid is None or key_valid.shape[1] != cache_pos + t:
+                got = "none" if key_valid is None else key_valid.shape[1]
+                raise ValueError(f"key_valid covers {got} slots, expected cache_pos+T = {cache_pos + t}")
+            mask = attention_mask(key_valid, torch.arange(cache_pos, cache_pos + t, device=embeds.device))
         x, kvs = embeds, []
-        use_ckpt = self.gradient_checkpointing and torch.is_grad_enabled() and not isinstance(kv, StaticKV)
+        use_ckpt = self.gradient_checkpointing and torch.is_grad_enabled() and not isinstance(kv, GroupKV)
         for i, layer in enumerate(self.layers):
             if use_ckpt:
                 x, k, v = checkpoint(layer, x, cos, sin, mask, kv, i, cache_pos, use_reentrant=False)

@@ -1,9 +1,11 @@
 """Batched autoregressive sampling over a preallocated KV cache, with GRPO-group prefix sharing.
 
-Each prompt is prefilled once (the opening tokens all prompts share, once for the batch: `VLM._prompt_states`); its
-cache rows are then copied into the G rows of its group (row p*G+g belongs to prompt p) and all rows decode
-together. Prompts are padded to one length L of key slots, so every row writes the same cache slot L+t at step t (one slice assignment per layer, no per-row scatter); RoPE positions and the key mask are
-per row. The per-step Python work is a fixed number of tensor ops, independent of the batch size.
+Each prompt is prefilled once (the opening tokens all prompts share, once for the batch: `VLM._prompt_states`), and
+its K/V stays once in the cache for the G rows of its group (row p*G+g belongs to prompt p; `qwen2.GroupKV`): each
+decoding step reads a prompt's keys once for all its rows (`qwen2.grouped_decode_attention`), and only the rows'
+own tokens are cached per row. Every row writes the same own-token slot t at step t (one slice assignment per layer,
+no per-row scatter); RoPE positions are per row. The per-step Python work is a fixed number of tensor ops,
+independent of the batch size.
 
 `SamplingParams` / `Completions` have the same fields as `grpo_core.policy`'s (vlm does not import grpo_core);
 any object with those attributes is accepted as params.
@@ -16,7 +18,7 @@ from typing import Any, Sequence
 
 import torch
 
-from .qwen2 import Qwen2ForCausalLM, StaticKV
+from .qwen2 import GroupKV, Qwen2ForCausalLM
 
 
 @dataclass
@@ -220,7 +222,7 @@ def generate(
     length + k on, whatever came before it (`position_jumps`, which training uses on the same rows).
     """
     cfg = lm.cfg
-    n_prompts, length = valid.shape
+    n_prompts = valid.shape[0]
     new = int(params.max_new_tokens)
     if new < 1:
         raise ValueError(f"max_new_tokens must be >= 1 (got {new})")
@@ -237,16 +239,11 @@ def generate(
     dev, g = valid.device, group_size
     batch = n_prompts * g
 
-    # Each distinct prompt was prefilled once; copy its K/V into its G rows.
-    cache = StaticKV.empty(cfg, batch, length + new, dev, kvs[0][0].dtype)
-    for layer, (k, v) in enumerate(kvs):
-        cache.k[layer][:, :, :length] = k.repeat_interleave(g, dim=0)
-        cache.v[layer][:, :, :length] = v.repeat_interleave(g, dim=0)
+    # Each distinct prompt was prefilled once; its K/V serves its G rows from one copy.
+    cache = GroupKV.for_prompts(kvs, valid, g, new)
     logits = lm.lm_head(last_hidden).repeat_interleave(g, dim=0)  # [B, V]
     del kvs, last_hidden
 
-    key_valid = torch.ones(batch, length + new, dtype=torch.bool, device=dev)
-    key_valid[:, :length] = valid.repeat_interleave(g, dim=0)
     pos = prompt_len.repeat_interleave(g)  # [B] RoPE position of the next token
     jumped = torch.zeros(batch, dtype=torch.bool, device=dev)  # `jump`: the row has written its jump token
     stop_ids = torch.tensor(sorted(set(params.stop_token_ids)), dtype=torch.long, device=dev)
@@ -298,7 +295,7 @@ def generate(
             pos = torch.where(first, pos + jump[1] - t, pos)
             jumped = jumped | first
         x = lm.model.embed_tokens(out[:, t : t + 1])  # [B, 1, H]
-        hidden, _ = lm.model(x, (pos + t)[:, None], key_valid[:, : length + t + 1], cache, length + t)
+        hidden, _ = lm.model(x, (pos + t)[:, None], None, cache, t)
         logits = lm.lm_head(hidden[:, -1])
     mask = mask[:, :steps]
     return Completions(
