@@ -200,7 +200,7 @@ def test_the_demo_says_first_when_it_will_run_in_fp32(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     monkeypatch.setattr(tc, "bf16_native", lambda device_type: False)
     note = fp32_demo_note("demo", "tiny-vision")
-    assert note is not None and "fp32" in note and "37-45 min" in note and "\n" not in note
+    assert note is not None and "fp32" in note and "27-45 min" in note and "\n" not in note
     assert fp32_demo_note("eval", "tiny-vision") is None
     assert fp32_demo_note("demo", "micro") is None
     monkeypatch.setattr(tc, "bf16_native", lambda device_type: device_type == "cpu")
