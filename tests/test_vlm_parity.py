@@ -83,6 +83,20 @@ def test_kv_cache_decode_equals_full_recompute(hf_dir):
     assert len({tuple(r) for r in seq[:group, ids.shape[1]:].tolist()}) > 1  # one prompt's rows wrote different text
 
 
+def test_group_cache_misuse_is_a_named_error(hf_dir):
+    d, _, tok = hf_dir
+    lm = load_model(d).language_model
+    ids, valid = left_pad(_prompts(tok)[:2], tok.pad_id)
+    with torch.no_grad():
+        _, kvs = lm.model(lm.model.embed_tokens(ids), left_padded_positions(valid), valid)
+        cache = GroupKV.for_prompts(kvs, valid, 2, 4)
+        two = lm.model.embed_tokens(torch.ones(4, 2, dtype=torch.long))
+        with pytest.raises(ValueError, match="one token per row at a time, got 2"):
+            lm.model(two, torch.zeros(4, 2, dtype=torch.long), None, cache, 0)
+        with pytest.raises(ValueError, match="key_valid is None; only a GroupKV cache"):
+            lm.model(two, torch.zeros(4, 2, dtype=torch.long), None)
+
+
 @pytest.mark.parametrize("n_heads,n_kv,p,group", [(4, 2, 3, 4), (3, 3, 3, 4), (8, 1, 3, 4), (4, 2, 1, 4), (4, 2, 3, 1),
                                                   (4, 2, 1, 1)],
                          ids=["gqa", "mha", "mqa", "one-prompt", "group-1", "one-row"])

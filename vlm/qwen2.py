@@ -323,9 +323,10 @@ class Qwen2Model(nn.Module):
         if isinstance(kv, GroupKV):
             mask = None
         else:
-            if key_valid is None or key_valid.shape[1] != cache_pos + t:
-                got = "none" if key_valid is None else key_valid.shape[1]
-                raise ValueError(f"key_valid covers {got} slots, expected cache_pos+T = {cache_pos + t}")
+            if key_valid is None:
+                raise ValueError("key_valid is None; only a GroupKV cache decodes without one")
+            if key_valid.shape[1] != cache_pos + t:
+                raise ValueError(f"key_valid covers {key_valid.shape[1]} slots, expected cache_pos+T = {cache_pos + t}")
             mask = attention_mask(key_valid, torch.arange(cache_pos, cache_pos + t, device=embeds.device))
         x, kvs = embeds, []
         use_ckpt = self.gradient_checkpointing and torch.is_grad_enabled() and not isinstance(kv, GroupKV)
