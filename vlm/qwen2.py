@@ -228,13 +228,7 @@ def attend(q, k, v, cos, sin, mask, kv, layer: int, cache_pos: int) -> tuple[tor
     if kv is not None:
         pk, pv = kv[layer]
         k, v = torch.cat((pk, k), dim=2), torch.cat((pv, v), dim=2)
-    if t == 1 and n_heads != n_kv:
-        # Decoding: fold each kv head's query heads into the query axis, so SDPA runs plain attention on the
-        # cache without expanding K/V per query head (about 1.5x faster on CPU at 24 rows x 350 keys).
-        out = F.scaled_dot_product_attention(q.view(b, n_kv, n_heads // n_kv, d), k, v, attn_mask=mask)
-        out = out.view(b, n_heads, 1, d)
-    else:
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=n_heads != n_kv)
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=n_heads != n_kv)
     return out.transpose(1, 2).reshape(b, t, -1), k, v
 
 
