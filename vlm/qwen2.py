@@ -213,7 +213,7 @@ def attend(q, k, v, cos, sin, mask, kv, layer: int, cache_pos: int) -> tuple[tor
     and v go after the prefix list's (k, v), or stand alone (kv None); with a GroupKV (one decoding step, T = 1)
     into its rows' own slot `cache_pos`, and the k and v returned are then the new ones.
     """
-    b, n_heads, t, d = q.shape
+    b, n_heads, t, _ = q.shape
     n_kv = k.shape[1]
     q = q * cos + _rotate_half(q) * sin
     k = k * cos + _rotate_half(k) * sin
