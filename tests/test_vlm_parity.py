@@ -188,3 +188,79 @@ def test_internvl_chat_layout_loads_with_its_keys(tmp_path):
     assert loaded.cfg.vision.hidden_size == vit.hidden_size and loaded.cfg.lm.rope_theta == 5e5
     for k, v in src.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
+
+
+def _lm(kind: str):
+    from vlm.internlm2 import InternLM2Config, InternLM2ForCausalLM
+    from vlm.phi3 import Phi3Config, Phi3ForCausalLM
+    from vlm.qwen2 import Qwen2Config, Qwen2ForCausalLM
+
+    sizes = dict(vocab_size=64, hidden_size=32, intermediate_size=48, num_hidden_layers=3, num_attention_heads=4,
+                 num_key_value_heads=2, max_position_embeddings=128)
+    cls, cfg = {"qwen2": (Qwen2ForCausalLM, Qwen2Config), "phi3": (Phi3ForCausalLM, Phi3Config),
+                "internlm2": (InternLM2ForCausalLM, InternLM2Config)}[kind]
+    torch.manual_seed(0)
+    lm = cls(cfg(**sizes))
+    with torch.no_grad():
+        for p in lm.parameters():
+            p.normal_(0, 0.2)
+    return lm.model
+
+
+@pytest.mark.parametrize("kind", ["qwen2", "phi3", "internlm2"])
+@pytest.mark.parametrize("prefix", [False, True])
+@pytest.mark.parametrize("keep", [1, 3])
+def test_keep_last_equals_the_full_forwards_tail_with_grads(kind, prefix, keep):
+    """Qwen2Model.forward(keep_last=k): the final layer runs the other tokens only as far as their K/V. Its hidden
+    states must be the full forward's last k, its K/V the full forward's, and so must the gradients of a loss on
+    both, over left-padded rows and after a computed prefix (the shared-opening path of VLM._prompt_states)."""
+    lm = _lm(kind)
+    g = torch.Generator().manual_seed(1)
+    b, t, s = 3, 9, 4 if prefix else 0
+    embeds = torch.randn(b, t, 32, generator=g)
+    own = torch.ones(b, t, dtype=torch.bool)
+    own[0, :3] = False  # left padding
+    own[2, :1] = False
+    pos = s + left_padded_positions(own)
+    valid = torch.cat((torch.ones(b, s, dtype=torch.bool), own), dim=1)
+    w_h, w_kv = torch.randn(keep, 32, generator=g), torch.randn(8, generator=g)  # head_dim 8
+
+    def run(keep_last):
+        lm.zero_grad()
+        kv = None
+        if prefix:
+            _, kv = lm(torch.randn(1, s, 32, generator=torch.Generator().manual_seed(2)),
+                       torch.arange(s)[None], torch.ones(1, s, dtype=torch.bool))
+            kv = [(k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1)) for k, v in kv]
+        h, kvs = lm(embeds, pos, valid, kv, s, keep_last=keep_last)
+        h = h[:, -keep:]
+        loss = (h * w_h).sum() + sum((k[:, :, -2:] @ w_kv).sum() + (v @ w_kv).pow(2).sum() for k, v in kvs)
+        loss.backward()
+        return h.detach(), [(k.detach(), v.detach()) for k, v in kvs], {n: p.grad.clone() for n, p in
+                                                                          lm.named_parameters() if p.grad is not None}
+
+    h_full, kv_full, g_full = run(0)
+    h_keep, kv_keep, g_keep = run(keep)
+    assert h_keep.shape == (b, keep, 32)
+    torch.testing.assert_close(h_keep, h_full, rtol=0, atol=2e-6)
+    for (k1, v1), (k2, v2) in zip(kv_full, kv_keep):
+        torch.testing.assert_close(k2, k1, rtol=0, atol=2e-6)
+        torch.testing.assert_close(v2, v1, rtol=0, atol=2e-6)
+    assert g_keep.keys() == g_full.keys()
+    for n in g_full:
+        torch.testing.assert_close(g_keep[n], g_full[n], rtol=1e-5, atol=1e-5, msg=lambda m, n=n: f"{n}: {m}")
+    # and the saving is real: the final layer's MLP ran on the kept tokens only, the one before it on all
+    seen = []
+    mlps = [getattr(layer, "mlp", None) or layer.feed_forward for layer in lm.layers]
+    hooks = [m.register_forward_hook(lambda m, args, out: seen.append(args[0].shape[1])) for m in mlps[-2:]]
+    run(keep)
+    for hk in hooks:
+        hk.remove()
+    assert seen[-2:] == [t, keep]  # (with a prefix, its own pass ran first)
+
+
+def test_keep_last_out_of_range_is_a_named_error():
+    lm = _lm("qwen2")
+    x, valid = torch.randn(1, 4, 32), torch.ones(1, 4, dtype=torch.bool)
+    with pytest.raises(ValueError, match="keep_last 5 is outside 0 .. 4"):
+        lm(x, torch.arange(4)[None], valid, keep_last=5)

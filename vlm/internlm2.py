@@ -65,10 +65,11 @@ class InternLM2Attention(nn.Module):
         self.wqkv = nn.Linear(cfg.hidden_size, (self.n_heads + 2 * self.n_kv) * self.head_dim, bias=cfg.qkv_bias)
         self.wo = nn.Linear(self.n_heads * self.head_dim, cfg.hidden_size, bias=cfg.qkv_bias)
 
-    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int):
-        groups = self.n_heads // self.n_kv
+    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int, keep: int = 0):
+        groups, t = self.n_heads // self.n_kv, x.shape[1]
         qkv = einops.rearrange(self.wqkv(x), "b t (h gs d) -> b h gs t d", gs=groups + 2, d=self.head_dim)
-        q = qkv[:, :, :groups].flatten(1, 2)  # [B, Hq, T, D]: kv head h serves query heads h*groups .. +groups-1
+        q = qkv[:, :, :groups, t - (keep or t):].flatten(1, 2)  # [B, Hq, Tq, D]: kv head h serves query heads
+        # h*groups .. +groups-1; with keep, only the last tokens query (one fused projection computed them all)
         k, v = qkv[:, :, -2], qkv[:, :, -1]  # [B, Hkv, T, D]
         out, k, v = attend(q, k, v, cos, sin, mask, kv, layer, cache_pos)
         return self.wo(out), k, v
@@ -93,9 +94,9 @@ class InternLM2DecoderLayer(nn.Module):
         self.ffn_norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
         self.feed_forward = InternLM2MLP(cfg)
 
-    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int):
-        a, k, v = self.attention(self.attention_norm(x), cos, sin, mask, kv, layer, cache_pos)
-        x = x + a
+    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int, keep: int = 0):
+        a, k, v = self.attention(self.attention_norm(x), cos, sin, mask, kv, layer, cache_pos, keep)
+        x = (x[:, -keep:] if keep else x) + a
         x = x + self.feed_forward(self.ffn_norm(x))
         return x, k, v
 

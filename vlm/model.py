@@ -432,25 +432,26 @@ class VLM(nn.Module):
     def _prompt_states(
         self, ctx: VLMContext, index: list[int]
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
-        """The LM over the prompts `index` of ctx: final hidden states [P, T, H] of the tokens that ran per prompt
-        (the last one is each prompt's last token), each layer's (k, v) [P, Hkv, L, D] and the key mask [P, L]
-        over all L key slots. The opening S tokens they share run once, as a [1, S] row whose K/V the prompts' own
-        tokens continue (T = L - S); the keys are then [shared S | left padding | own tokens], and every token
-        keeps the RoPE position it has alone. With nothing shared, T = L."""
+        """The LM over the prompts `index` of ctx: the final hidden state [P, 1, H] of each prompt's last token (the
+        only one its callers read, so the final layer runs the other tokens only as far as their K/V:
+        `Qwen2Model.forward`'s keep_last), each layer's (k, v) [P, Hkv, L, D] and the key mask [P, L] over all L key
+        slots. The opening S tokens they share run once, as a [1, S] row whose K/V the prompts' own tokens continue;
+        the keys are then [shared S | left padding | own tokens], and every token keeps the RoPE position it has
+        alone."""
         lm = self.language_model.model
         s = self.shared_prefix_len([ctx.input_ids[i] for i in index])
         if s == 0:
             embeds, valid = self._prompt_batch(ctx, index)
-            h, kvs = lm(embeds, sampler.left_padded_positions(valid), valid)
+            h, kvs = lm(embeds, sampler.left_padded_positions(valid), valid, keep_last=1)
             return h, kvs, valid
         head = ctx.input_ids[index[0]][None, :s]  # [1, S]
         head_valid = torch.ones_like(head, dtype=torch.bool)
-        _, head_kv = lm(lm.embed_tokens(head), torch.arange(s, device=head.device)[None], head_valid)
+        _, head_kv = lm(lm.embed_tokens(head), torch.arange(s, device=head.device)[None], head_valid, keep_last=1)
         embeds, own_valid = self._prompt_batch(ctx, index, start=s)  # [P, L-S, H]
         p = len(index)
         head_kv = [(k.expand(p, -1, -1, -1), v.expand(p, -1, -1, -1)) for k, v in head_kv]
         valid = torch.cat((head_valid.expand(p, s), own_valid), dim=1)
-        h, kvs = lm(embeds, s + sampler.left_padded_positions(own_valid), valid, head_kv, s)
+        h, kvs = lm(embeds, s + sampler.left_padded_positions(own_valid), valid, head_kv, s, keep_last=1)
         return h, kvs, valid
 
     def output_embedding(self) -> torch.Tensor:

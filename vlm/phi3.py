@@ -91,10 +91,11 @@ class Phi3Attention(nn.Module):
         self.qkv_proj = nn.Linear(cfg.hidden_size, (self.n_heads + 2 * self.n_kv) * self.head_dim, bias=False)
         self.o_proj = nn.Linear(self.n_heads * self.head_dim, cfg.hidden_size, bias=False)
 
-    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int):
+    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int, keep: int = 0):
         b, t, _ = x.shape
         qkv = self.qkv_proj(x).view(b, t, self.n_heads + 2 * self.n_kv, self.head_dim).transpose(1, 2)
         q, k, v = qkv.split((self.n_heads, self.n_kv, self.n_kv), dim=1)  # [B, Hq | Hkv | Hkv, T, D]
+        q = q[:, :, t - (keep or t):]  # one fused projection: the queries of tokens that are keys only are dropped
         out, k, v = attend(q, k, v, cos, sin, mask, kv, layer, cache_pos)
         return self.o_proj(out), k, v
 
@@ -141,11 +142,11 @@ class Phi3Model(Qwen2Model):
         a = c.rope_attention_factor
         return (emb.cos() * a).to(dtype), (emb.sin() * a).to(dtype)
 
-    def forward(self, embeds, positions, key_valid, kv=None, cache_pos: int = 0):
+    def forward(self, embeds, positions, key_valid, kv=None, cache_pos: int = 0, keep_last: int = 0):
         w = self.cfg.sliding_window
         if w and key_valid.shape[1] > w:
             raise ValueError(f"{key_valid.shape[1]} key slots exceed Phi-3's sliding_window {w}; not supported")
-        return super().forward(embeds, positions, key_valid, kv, cache_pos)
+        return super().forward(embeds, positions, key_valid, kv, cache_pos, keep_last)
 
 
 class Phi3ForCausalLM(Qwen2ForCausalLM):

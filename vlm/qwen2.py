@@ -209,13 +209,19 @@ def attention_mask(key_valid: torch.Tensor, q_pos: torch.Tensor) -> torch.Tensor
 def attend(q, k, v, cos, sin, mask, kv, layer: int, cache_pos: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The attention core every decoder here shares, after its own projections.
 
-    q [B, Hq, T, D], k and v [B, Hkv, T, D], before RoPE -> (out [B, T, Hq*D], the layer's full k and v). The new k
-    and v go after the prefix list's (k, v), or stand alone (kv None); with a GroupKV (one decoding step, T = 1)
-    into its rows' own slot `cache_pos`, and the k and v returned are then the new ones.
+    q [B, Hq, Tq, D], k and v [B, Hkv, T, D], before RoPE -> (out [B, Tq, Hq*D], the layer's full k and v). The
+    queries are the last Tq <= T of the T new tokens (`keep_last` of `Qwen2Model.forward`: the other tokens are
+    only keys here); cos and sin [B, 1, T, D] and mask [B, 1, T, Tk] cover all T. The new k and v go after the
+    prefix list's (k, v), or stand alone (kv None); with a GroupKV (one decoding step, T = 1) into its rows' own slot
+    `cache_pos`, and the k and v returned are then the new ones.
     """
-    b, n_heads, t, _ = q.shape
-    n_kv = k.shape[1]
-    q = q * cos + _rotate_half(q) * sin
+    b, n_heads, tq, _ = q.shape
+    n_kv, t = k.shape[1], k.shape[2]
+    if tq < t:
+        mask = None if mask is None else mask[:, :, t - tq:]
+        q = q * cos[:, :, t - tq:] + _rotate_half(q) * sin[:, :, t - tq:]
+    else:
+        q = q * cos + _rotate_half(q) * sin
     k = k * cos + _rotate_half(k) * sin
     if isinstance(kv, GroupKV):
         if t != 1:
@@ -229,7 +235,7 @@ def attend(q, k, v, cos, sin, mask, kv, layer: int, cache_pos: int) -> tuple[tor
         pk, pv = kv[layer]
         k, v = torch.cat((pk, k), dim=2), torch.cat((pv, v), dim=2)
     out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=n_heads != n_kv)
-    return out.transpose(1, 2).reshape(b, t, -1), k, v
+    return out.transpose(1, 2).reshape(b, tq, -1), k, v
 
 
 class Qwen2Attention(nn.Module):
@@ -241,9 +247,11 @@ class Qwen2Attention(nn.Module):
         self.v_proj = nn.Linear(cfg.hidden_size, self.n_kv * self.head_dim, bias=cfg.qkv_bias)
         self.o_proj = nn.Linear(self.n_heads * self.head_dim, cfg.hidden_size, bias=False)
 
-    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int):
+    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int, keep: int = 0):
+        """keep > 0: only the last `keep` tokens query (the others are keys only); the output is then [B, keep, H]."""
         b, t, _ = x.shape
-        q = self.q_proj(x).view(b, t, self.n_heads, self.head_dim).transpose(1, 2)  # [B, Hq, T, D]
+        tq = keep or t
+        q = self.q_proj(x[:, t - tq:]).view(b, tq, self.n_heads, self.head_dim).transpose(1, 2)  # [B, Hq, Tq, D]
         k = self.k_proj(x).view(b, t, self.n_kv, self.head_dim).transpose(1, 2)  # [B, Hkv, T, D]
         v = self.v_proj(x).view(b, t, self.n_kv, self.head_dim).transpose(1, 2)
         out, k, v = attend(q, k, v, cos, sin, mask, kv, layer, cache_pos)
@@ -272,9 +280,10 @@ class Qwen2DecoderLayer(nn.Module):
         self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
         self.mlp = type(self).mlp_cls(cfg)
 
-    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int):
-        a, k, v = self.self_attn(self.input_layernorm(x), cos, sin, mask, kv, layer, cache_pos)
-        x = x + a
+    def forward(self, x, cos, sin, mask, kv, layer: int, cache_pos: int, keep: int = 0):
+        """x [B, T, H] -> (x [B, keep or T, H], k, v): with keep > 0 the other tokens stop after their K/V."""
+        a, k, v = self.self_attn(self.input_layernorm(x), cos, sin, mask, kv, layer, cache_pos, keep)
+        x = (x[:, -keep:] if keep else x) + a
         x = x + self.mlp(self.post_attention_layernorm(x))
         return x, k, v
 
@@ -304,15 +313,21 @@ class Qwen2Model(nn.Module):
         key_valid: torch.Tensor | None,
         kv: GroupKV | list[tuple[torch.Tensor, torch.Tensor]] | None = None,
         cache_pos: int = 0,
+        keep_last: int = 0,
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         """embeds [B, T, H]; positions [B, T] (RoPE position of each row's token); key_valid [B, Tk] over all key
         slots seen by this call (cache/prefix slots, then these T). Queries occupy slots cache_pos .. cache_pos+T-1
         (with a prefix list, cache_pos must equal the prefix length). With a GroupKV, key_valid is None (the cache
         holds its prompts' key mask, and each row sees all its own tokens) and cache_pos is the decoding step.
 
-        Returns the final-normed hidden states [B, T, H] and each layer's full (k, v) [B, Hkv, Tk, D].
+        Returns the final-normed hidden states [B, T, H] and each layer's full (k, v) [B, Hkv, Tk, D]. keep_last > 0:
+        only the hidden states of the last `keep_last` tokens, [B, keep_last, H]; the final layer then runs the
+        other tokens only as far as their K/V (a prefill reads one hidden state per prompt: its last token's, and
+        the rest of the final layer's work on the prompt, about a quarter of a 4-layer model's, is saved).
         """
         t = embeds.shape[1]
+        if not 0 <= keep_last <= t:
+            raise ValueError(f"keep_last {keep_last} is outside 0 .. {t}, the tokens of this call")
         cos, sin = self.rope(positions, embeds.dtype)
         if isinstance(kv, GroupKV):
             mask = None
@@ -324,11 +339,13 @@ class Qwen2Model(nn.Module):
             mask = attention_mask(key_valid, torch.arange(cache_pos, cache_pos + t, device=embeds.device))
         x, kvs = embeds, []
         use_ckpt = self.gradient_checkpointing and torch.is_grad_enabled() and not isinstance(kv, GroupKV)
+        last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
+            keep = keep_last if i == last else 0
             if use_ckpt:
-                x, k, v = checkpoint(layer, x, cos, sin, mask, kv, i, cache_pos, use_reentrant=False)
+                x, k, v = checkpoint(layer, x, cos, sin, mask, kv, i, cache_pos, keep, use_reentrant=False)
             else:
-                x, k, v = layer(x, cos, sin, mask, kv, i, cache_pos)
+                x, k, v = layer(x, cos, sin, mask, kv, i, cache_pos, keep)
             kvs.append((k, v))
         return self.norm(x), kvs
 
