@@ -118,36 +118,59 @@ class Pipeline:
     def _run(self, name: str, args: list[str], distributed: bool = True) -> None:
         self._run_parallel([(name, args)], distributed)
 
-    def _run_parallel(self, jobs: list[tuple[str, list[str]]], distributed: bool = True) -> None:
-        """Run independent steps side by side. Single-process runs on this 2-core class of machine: two
-        one-thread processes do about 1.4x the work of one two-thread process, so pairs of independent
-        trainings share the cores. With NPROC > 1 (torchrun) the steps run one after another."""
-        if self.nproc > 1 or len(jobs) == 1:
-            batches = [[j] for j in jobs]
-        else:
-            batches = [jobs[i : i + self.parallel] for i in range(0, len(jobs), self.parallel)]
-        for batch in batches:
-            env = dict(os.environ)
-            if len(batch) > 1:
-                env["OMP_NUM_THREADS"] = "1"
-            procs = []
-            t0 = time.perf_counter()
-            for name, args in batch:
-                print(f"\n== {name}: {' '.join(shlex.quote(c) for c in ['drive-r1', *args])}", flush=True)
-                procs.append((name, subprocess.Popen(self._command(args, distributed), cwd=REPO, env=env)))
-            for name, proc in procs:
-                rc = proc.wait()
-                if rc != 0:
-                    for _, other in procs:
-                        other.kill()
-                    raise SystemExit(f"pipeline: step '{name}' failed with exit code {rc}")
-                self.timings[name] = round(time.perf_counter() - t0, 1)
-            if len(batch) > 1:
-                self.timings[" + ".join(n for n, _ in batch) + " (side by side)"] = round(time.perf_counter() - t0, 1)
-            self.runs.mkdir(parents=True, exist_ok=True)
-            from data.schema import atomic_write_text
+    def _run_parallel(self, jobs: list[tuple[str, list[str]]], distributed: bool = True,
+                      after: dict[str, tuple[str, ...]] | None = None, label: str = "") -> None:
+        """Run independent steps side by side: single-process runs on this 2-core class of machine, where two
+        one-thread processes do about 1.4x the work of one two-thread process. Up to `parallel` steps run at once,
+        one thread each (the thread count does not change a step's numbers). A step starts as soon as a slot is
+        free and the steps it waits on have finished (`after`: name -> step names; a name outside `jobs` is a
+        step already run), the first such in list order: put the longest chain first. With NPROC > 1 (torchrun)
+        the steps run one after another. timings.json gets each step's own wall time, and with more than one step
+        the group's as `label` (default "A + B + ... (side by side)")."""
+        names = [name for name, _ in jobs]
+        after = {name: tuple(d for d in deps if d in names) for name, deps in (after or {}).items()}  # others ran
+        for name, deps in after.items():
+            if name not in names or any(names.index(d) >= names.index(name) for d in deps):
+                raise ValueError(f"pipeline: step {name!r} waits on {deps}: each must come before it in the group")
+        width = 1 if self.nproc > 1 or len(jobs) == 1 else self.parallel
+        env = dict(os.environ)
+        if width > 1:
+            env["OMP_NUM_THREADS"] = "1"
+        pending, running, done = list(jobs), {}, set()  # running: name -> (process, start time)
+        t0 = time.perf_counter()
+        try:
+            while pending or running:
+                for name, args in [j for j in pending if all(d in done for d in after.get(j[0], ()))]:
+                    if len(running) == width:
+                        break
+                    print(f"\n== {name}: {' '.join(shlex.quote(c) for c in ['drive-r1', *args])}", flush=True)
+                    running[name] = (subprocess.Popen(self._command(args, distributed), cwd=REPO, env=env),
+                                     time.perf_counter())
+                    pending.remove((name, args))
+                finished = [n for n, (proc, _) in running.items() if proc.poll() is not None]
+                if not finished:
+                    time.sleep(0.2)
+                    continue
+                for name in finished:
+                    proc, started = running.pop(name)
+                    if proc.returncode != 0:
+                        raise SystemExit(f"pipeline: step '{name}' failed with exit code {proc.returncode}")
+                    done.add(name)
+                    self.timings[name] = round(time.perf_counter() - started, 1)
+                    self._save_timings()
+        finally:
+            for proc, _ in running.values():  # a failed step (or ^C) stops the ones beside it
+                proc.kill()
+                proc.wait()
+        if len(jobs) > 1 and width > 1:
+            self.timings[label or " + ".join(names) + " (side by side)"] = round(time.perf_counter() - t0, 1)
+            self._save_timings()
 
-            atomic_write_text(self.timings_path, json.dumps(self.timings, indent=2) + "\n")
+    def _save_timings(self) -> None:
+        from data.schema import atomic_write_text
+
+        self.runs.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.timings_path, json.dumps(self.timings, indent=2) + "\n")
 
     def _step_config(self, name: str) -> str:
         """The configs/PRESET/ file a training step runs with."""
@@ -214,9 +237,11 @@ class Pipeline:
         self._run("data", ["data", "synth", "--out", str(self.data_dir), "--train", str(d.train), "--val",
                            str(d.val), "--seed", str(d.seed), "--image-size", str(d.image_size)], distributed=False)
 
-    def train_sft(self) -> None:
+    def train_sft(self, then: list[tuple[str, list[str]]] = (), after: dict[str, tuple[str, ...]] | None = None,
+                  label: str = "") -> None:
         """Stage-1 QA, the no-CoT probe (trajectory-only targets; it judges difficulty), the fast-and-slow split, and
-        the stage-2 rows: fast-and-slow, and the long-only and short-only baselines.
+        the stage-2 rows: fast-and-slow, and the long-only and short-only baselines. `then`: steps that join the
+        last group of rows (`demo`: GRPO and the evals, each waiting on its inputs by `after`), under `label`.
 
         `stage2_from = "stage1"` (the paper): every planning row starts from the stage-1 model for the same steps and
         the probe is the no-CoT row. Rows that do not wait on each other run side by side: [no-CoT, short-only],
@@ -250,33 +275,60 @@ class Pipeline:
         # the paper's rows see every training scene (set fast_slow_limit = 0); probe rows share the scored subset
         rows = f"data.train={train if paper else stage2}"
         long = self._train_args("cot_long", "sft", "stage2.toml", [rows, init, "target=long"])
-        jobs = [mix, long] if self.cfg.baselines else [mix]
+        # the fast-and-slow row first: GRPO (a `then` step) waits on it alone, and the longest rows start first
+        jobs = [mix, *then[:1], long] if self.cfg.baselines else [mix, *then[:1]]
         if not paper:
             nocot = self._train_args("nocot", "sft", "stage2.toml", [rows, init, "target=none"])
             short = self._train_args("cot_short", "sft", "stage2.toml", [rows, init, "target=short"])
-            jobs = [nocot, mix] + ([long, short] if self.cfg.baselines else [])
-        self._run_parallel(jobs)
+            jobs = jobs + ([short] if self.cfg.baselines else []) + [nocot]
+        self._run_parallel(jobs + list(then[1:]), after=after, label=label)
+
+    def _grpo_job(self) -> tuple[str, list[str]]:
+        return self._train_args("grpo", "grpo", "grpo.toml", [f"data.train={self.data_dir / 'train.jsonl'}",
+                                                             f"data.val={self.data_dir / 'val.jsonl'}",
+                                                             f"model.init={self.model('cot_mix')}"])
 
     def train_grpo(self) -> None:
-        self._train("grpo", "grpo", "grpo.toml", [f"data.train={self.data_dir / 'train.jsonl'}",
-                                                 f"data.val={self.data_dir / 'val.jsonl'}",
-                                                 f"model.init={self.model('cot_mix')}"])
+        self._run(*self._grpo_job())
+
+    def train_and_eval(self) -> None:
+        """`demo`'s train-sft, train-grpo and eval. After the fast-and-slow split, the stage-2 rows, GRPO and the
+        evals form one group (`_run_parallel`): GRPO starts as soon as the fast-and-slow row is trained and each
+        eval as soon as its model is, beside the rows still training, so no core waits for a slower neighbour.
+        Every step runs as `train-sft`, `train-grpo` and `eval` run it, with the same inputs and numbers."""
+        if self.nproc > 1:  # torchrun steps run one after another anyway
+            self.train_sft()
+            self.train_grpo()
+            self.eval()
+            return
+        grpo = self._grpo_job()
+        models = self.planned_models()
+        evals = self._eval_jobs(self.data_dir / "val.jsonl", self.runs / "eval", self.cfg.eval_limit,
+                                names=["grpo", *[m for m in models if m != "grpo"]])
+        after = {"grpo": ("cot_mix",)} | {job[0]: (job[0].split()[-1],) for job in evals if job[0].startswith("eval ")}
+        self.train_sft(then=[grpo, *evals], after=after, label="stage-2 rows, grpo and evals (side by side)")
+        self._write_table(self.runs, self.data_dir / "val.jsonl", self.cfg.eval_limit, self.timings)
+
+    def planned_models(self) -> list[str]:
+        """The planning models `train-sft` and `train-grpo` train under this config (results-table order)."""
+        return ["nocot", *(["cot_long", "cot_short"] if self.cfg.baselines else []), "cot_mix", "grpo"]
 
     def models(self) -> list[str]:
-        names = ["nocot", "cot_long", "cot_short", "cot_mix", "grpo"]
-        return [n for n in names if self.model(n).is_dir()]
+        return [n for n in self.planned_models() if self.model(n).is_dir()]
 
-    def _eval_jobs(self, val: Path, out: Path, limit: int, tag: str = "eval") -> list[tuple[str, list[str]]]:
-        """One `drive-r1 eval --both` per trained model on `val`, into out/<model>/ (and eval-qa on stage-1)."""
+    def _eval_jobs(self, val: Path, out: Path, limit: int, tag: str = "eval",
+                   names: list[str] | None = None) -> list[tuple[str, list[str]]]:
+        """One `drive-r1 eval --both` per trained model (or per one of `names`) on `val`, into out/<model>/, and
+        eval-qa on stage-1."""
         jobs = []
-        for name in self.models():
+        for name in self.models() if names is None else names:
             jobs.append((f"{tag} {name}", ["eval", "--model", str(self.model(name)), "--data", str(val), "--both",
                                            "--out", str(out / name), "--limit", str(limit),
                                            "--batch-size", str(self.cfg.eval_batch_size),
                                            "--max-new-tokens", str(self.cfg.eval_max_new_tokens)]
                          + (["--bf16"] if self.cfg.bf16 else [])
                          + (["--constrain-trajectory"] if self.cfg.eval_constrain else [])))
-        if self.model("stage1").is_dir():
+        if names is not None or self.model("stage1").is_dir():  # names: planned before stage-1 is trained
             jobs.append((f"{tag}-qa stage1", ["eval-qa", "--model", str(self.model("stage1")), "--data", str(val),
                                               "--out", str(out / "stage1_qa.json")]))
         return jobs
@@ -369,12 +421,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if args.step in ("data", "demo"):
         p.data()
-    if args.step in ("train-sft", "demo"):
+    if args.step == "train-sft":
         p.train_sft()
-    if args.step in ("train-grpo", "demo"):
+    if args.step == "train-grpo":
         p.train_grpo()
-    if args.step in ("eval", "demo"):
+    if args.step == "eval":
         p.eval()
+    if args.step == "demo":
+        p.train_and_eval()
     if args.step == "eval-fresh":
         p.eval_fresh()
     if args.step == "demo":

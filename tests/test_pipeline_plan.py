@@ -1,6 +1,8 @@
 """Which steps `train-sft` runs, from which init, on which data, and which of them share the cores: both
 `stage2_from` structures, recorded without training anything."""
 
+import json
+import time
 from pathlib import Path
 
 import pytest
@@ -15,7 +17,7 @@ def _plan(tmp_path, stage2_from: str, baselines: bool = True, vision: bool = Fal
     p = Pipeline("micro", tmp_path, 1, structure + list(overrides))  # settings the step sets are checked against
     batches = []
 
-    def record(jobs, distributed=True):
+    def record(jobs, distributed=True, **_):
         batch = []
         for name, args in jobs:
             sets = dict(args[i + 1].split("=", 1) for i, a in enumerate(args) if a == "--set")
@@ -50,7 +52,8 @@ def test_paper_structure_starts_every_row_from_stage1(tmp_path):
 def test_probe_structure_continues_the_probe(tmp_path):
     batches = _plan(tmp_path, "probe")
     names = [[n for n, _ in b] for b in batches]
-    assert names == [["stage1"], ["probe"], ["fast-slow"], ["nocot", "cot_mix", "cot_long", "cot_short"]]
+    # the fast-and-slow row first (GRPO waits on it in `demo`), then the longest rows
+    assert names == [["stage1"], ["probe"], ["fast-slow"], ["cot_mix", "cot_long", "cot_short", "nocot"]]
     rows = {n: s for b in batches for n, s in b}
     assert _init(rows["probe"]) == "stage1" and rows["fast-slow"]["model"].endswith("probe/model")
     for n in ("nocot", "cot_mix", "cot_long", "cot_short"):
@@ -144,7 +147,7 @@ def test_eval_constrain_reaches_every_planning_eval(tmp_path, monkeypatch, const
     for name in ("nocot", "cot_mix", "grpo", "stage1"):
         (tmp_path / name / "model").mkdir(parents=True)
     jobs = []
-    p._run_parallel = lambda batch, distributed=True: jobs.extend(batch)
+    p._run_parallel = lambda batch, distributed=True, **_: jobs.extend(batch)
     monkeypatch.setattr(drive_r1.results, "results_table", lambda *a, **k: "table")
     p.eval()
     evals = {name: args for name, args in jobs if args[0] == "eval"}
@@ -215,3 +218,49 @@ def test_an_eval_fresh_key_out_of_range_is_named_before_anything_runs(tmp_path, 
     with pytest.raises(SystemExit) as e:
         Pipeline("micro", tmp_path / "run", 1, [setting])
     assert str(e.value) == needle and not (tmp_path / "run").exists()
+
+
+def _sleepers(p, monkeypatch, log, seconds: dict[str, float], codes: dict[str, int] = {}):  # noqa: B006
+    """Make each step `name` a process that logs its start and end to `log`, sleeps, and exits with codes[name]."""
+    import sys
+
+    def command(args, distributed):
+        name = args[0]
+        code = (f"import time; w = lambda e: open({str(log)!r}, 'a').write(e + ' {name}\\n'); w('start'); "
+                f"time.sleep({seconds[name]}); w('end'); raise SystemExit({codes.get(name, 0)})")
+        return [sys.executable, "-c", code]
+
+    monkeypatch.setattr(p, "_command", command)
+
+
+def test_side_by_side_steps_start_when_a_slot_and_their_inputs_are_free(tmp_path, monkeypatch):
+    p = Pipeline("micro", tmp_path / "run", 1)
+    p.parallel = 2
+    log = tmp_path / "log"
+    _sleepers(p, monkeypatch, log, {"a": 4.0, "c": 0.1, "b": 0.3, "d": 0.3})
+    p._run_parallel([("a", ["a"]), ("c", ["c"]), ("b", ["b"]), ("d", ["d"])], after={"c": ("a", "x")}, label="all")
+    # a and b take the two slots (c waits on a; x is outside the group: a step run before); when b ends d takes
+    # its slot, and c starts only once a has ended
+    events = log.read_text().split("\n")[:-1]
+    assert set(events[:2]) == {"start a", "start b"}  # started together: either may write first
+    assert events[2:] == ["end b", "start d", "end d", "end a", "start c", "end c"]
+    timings = json.loads((tmp_path / "run" / "timings.json").read_text())
+    assert set(timings) == {"a", "b", "c", "d", "all"} and timings["a"] >= 4.0 and timings["all"] >= timings["a"]
+
+
+def test_a_failed_side_by_side_step_stops_its_neighbours(tmp_path, monkeypatch):
+    p = Pipeline("micro", tmp_path / "run", 1)
+    p.parallel = 2
+    log = tmp_path / "log"
+    _sleepers(p, monkeypatch, log, {"slow": 60.0, "bad": 0.2, "next": 0.1}, codes={"bad": 3})
+    t0 = time.perf_counter()
+    with pytest.raises(SystemExit, match="step 'bad' failed with exit code 3"):
+        p._run_parallel([("slow", ["slow"]), ("bad", ["bad"]), ("next", ["next"])])
+    assert time.perf_counter() - t0 < 30  # slow was killed, not waited for
+    assert "start next" not in log.read_text() and "end slow" not in log.read_text()
+
+
+def test_a_step_waiting_on_a_later_one_is_refused(tmp_path):
+    p = Pipeline("micro", tmp_path / "run", 1)
+    with pytest.raises(ValueError, match="step 'a' waits on"):
+        p._run_parallel([("a", ["a"]), ("b", ["b"])], after={"a": ("b",)})
