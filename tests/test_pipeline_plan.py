@@ -203,7 +203,7 @@ def test_the_demo_says_first_when_it_will_run_in_fp32(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     monkeypatch.setattr(tc, "bf16_native", lambda device_type: False)
     note = fp32_demo_note("demo", "tiny-vision")
-    assert note is not None and "fp32" in note and "27-45 min" in note and "\n" not in note
+    assert note is not None and "fp32" in note and "24-45 min" in note and "\n" not in note
     assert fp32_demo_note("eval", "tiny-vision") is None
     assert fp32_demo_note("demo", "micro") is None
     monkeypatch.setattr(tc, "bf16_native", lambda device_type: device_type == "cpu")
@@ -264,3 +264,21 @@ def test_a_step_waiting_on_a_later_one_is_refused(tmp_path):
     p = Pipeline("micro", tmp_path / "run", 1)
     with pytest.raises(ValueError, match="step 'a' waits on"):
         p._run_parallel([("a", ["a"]), ("b", ["b"])], after={"a": ("b",)})
+
+
+@pytest.mark.parametrize("structure", ["probe", "stage1"])
+def test_demo_runs_grpo_and_the_evals_in_the_stage2_group(tmp_path, monkeypatch, structure):
+    p = Pipeline("micro", tmp_path, 1, [f"stage2_from={structure}"])
+    groups = []
+    monkeypatch.setattr(p, "_run_parallel", lambda jobs, distributed=True, after=None, label="": groups.append(
+        ([n for n, _ in jobs], after or {}, label)))
+    monkeypatch.setattr(p, "_write_table", lambda *a: None)
+    p.train_and_eval()
+    names, after, label = groups[-1]
+    evals = ["eval grpo", "eval nocot", "eval cot_long", "eval cot_short", "eval cot_mix", "eval-qa stage1"]
+    rows = ["cot_mix", "grpo", "cot_long", "cot_short", "nocot"] if structure == "probe" else ["cot_mix", "grpo",
+                                                                                               "cot_long"]
+    assert names == rows + evals and label
+    assert after["grpo"] == ("cot_mix",)  # GRPO waits on its start alone, not on the baselines
+    assert all(after[f"eval {m}"] == (m,) for m in ("grpo", "nocot", "cot_long", "cot_short", "cot_mix"))
+    assert "eval-qa stage1" not in after  # stage-1 was trained before the group

@@ -494,8 +494,10 @@ def test_sft_and_grpo_under_torchrun_with_fsdp(world, tmp_path):
         plain = run(kind, tmp_path / f"{kind}-plain")
         key = "train/loss"
         assert [r[key] for r in sharded] == pytest.approx([r[key] for r in plain], rel=1e-5, abs=1e-7)
+        # abs: the micro GRPO run's rewards are all 0 (12 tokens never close a plan), so its only gradient is the
+        # KL term's at policy = reference, rounding noise of 1e-9 to 1e-6 that either run may round to exactly 0
         assert [r["train/grad_norm"] for r in sharded] == pytest.approx([r["train/grad_norm"] for r in plain],
-                                                                        rel=1e-5)
+                                                                        rel=1e-5, abs=1e-5)
         a, b = (load_file(str(tmp_path / f"{kind}-{m}" / "model" / "model.safetensors")) for m in ("fsdp", "plain"))
         assert a.keys() == b.keys()
         assert all(a[k].shape == b[k].shape for k in a)  # whole tensors, not one rank's shards
