@@ -241,7 +241,8 @@ class Pipeline:
                   label: str = "") -> None:
         """Stage-1 QA, the no-CoT probe (trajectory-only targets; it judges difficulty), the fast-and-slow split, and
         the stage-2 rows: fast-and-slow, and the long-only and short-only baselines. `then`: steps that join the
-        last group of rows (`demo`: GRPO and the evals, each waiting on its inputs by `after`), under `label`.
+        last group of rows, the first of them right after the fast-and-slow row (`demo`: GRPO, then the evals, each
+        waiting on its inputs by `after`); `label` names the group in timings.json.
 
         `stage2_from = "stage1"` (the paper): every planning row starts from the stage-1 model for the same steps and
         the probe is the no-CoT row. Rows that do not wait on each other run side by side: [no-CoT, short-only],
