@@ -385,7 +385,8 @@ def fp32_demo_note(step: str, preset: str) -> str | None:
     if step != "demo" or preset != "tiny-vision" or torch.cuda.is_available() or bf16_native("cpu"):
         return None
     return ("pipeline: this CPU has no native bf16 (AMX-BF16 or AVX512-BF16), so every step runs in fp32: on 2 cores "
-            "the demo took 24-45 min, against 17-18 on a CPU with AMX or AVX512-BF16 (README, 'A CPU without bf16')")
+            "the demo took 24-45 min with a 300-step stage 0, against 17-20 on a CPU with AMX or AVX512-BF16 "
+            "(README, 'A CPU without bf16')")
 
 
 def main(argv: list[str] | None = None) -> int:
