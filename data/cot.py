@@ -249,9 +249,10 @@ FACT_KEYS = ("Light", "Pedestrian", "Lead", "Lane", "Road")  # the clauses of `f
 def parse_fact_line(text: str) -> list[tuple[str, str]]:
     """The (key, value) clauses a CoT opens with, in order, up to len(FACT_KEYS) of them; it stops at the first
     sentence that is not "Key: value." ("Light: red, 25 to 50 m ahead. Pedestrian: none. ..." ->
-    [("Light", "red, 25 to 50 m ahead"), ("Pedestrian", "none"), ...])."""
+    [("Light", "red, 25 to 50 m ahead"), ("Pedestrian", "none"), ...]). A </think> ends the line, so a reasoning
+    that is the fact line alone reads as the line."""
     out = []
-    for clause in text.removeprefix("<think>").split(". ")[: len(FACT_KEYS)]:
+    for clause in text.removeprefix("<think>").split("</think>")[0].split(". ")[: len(FACT_KEYS)]:
         key, sep, value = clause.partition(": ")
         if not sep or not key or " " in key:
             break

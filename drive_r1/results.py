@@ -3,7 +3,8 @@
 Rows: constant-velocity extrapolation; the history-only model (the no-CoT model with its images removed); no-CoT
 SFT; RP-CoT SFT with long CoT only, short CoT only, and fast-and-slow; and fast-and-slow + GRPO. Every model row
 also shows its L2 Avg without images and the visual-grounding gap (no-image minus image); every CoT row how often
-its decision sentence names the reference's cue (`drive_r1.recipes.evaluate.reasoning_accuracy`).
+its decision sentence names the reference's cue (`drive_r1.recipes.evaluate.reasoning_accuracy`), and, in a
+table of its own, how often its opening fact line states each fact (`drive_r1.recipes.evaluate.fact_accuracy`).
 """
 
 from __future__ import annotations
@@ -61,6 +62,35 @@ def fit_table(train: list, samples: list) -> list[str]:
     return ["", f"What the world affords: ridge least-squares maps fitted on the {len(train)} training scenes. The "
                 "fact rows read the generator's reference facts, which no model is given.", "",
             "| linear planner reading | L2 1s | L2 2s | L2 3s | L2 Avg | Col Avg |", "|---|---|---|---|---|---|", *rows]
+
+
+def fact_lines(runs: Path) -> list[str]:
+    """Each CoT row's fact line against the reference's, clause by clause, with the images
+    (`drive_r1.recipes.evaluate.fact_accuracy`); nothing when no row reports one."""
+    got = []
+    for name, model, variant in ROWS:
+        path = runs / "eval" / model / "scores.json"
+        if path.is_file():
+            facts = json.loads(path.read_text())[variant].get("facts")
+            if facts is not None:
+                got.append((name, facts))
+    if not got:
+        return []
+    keys = list(got[0][1]["by_key"])
+
+    def cells(by_key: dict, what: str) -> str:
+        return " | ".join(_pct(by_key[k][what]) if k in by_key else "–" for k in keys)
+
+    blind = " | ".join(_pct(1 / got[0][1]["by_key"][k]["values"]) if k in got[0][1]["by_key"] else "–" for k in keys)
+    lines = ["", f"The CoT rows' opening fact lines on the same {got[0][1]['n']} val samples, with the images: the share "
+                 "stated exactly, clause by clause, and the mean over each clause's values of the share of their "
+                 "samples stated exactly (recall). A model blind to a fact scores at most the first row on both.", "",
+             "| row | whole line | " + " | ".join(keys) + " | " + " | ".join(f"{k} recall" for k in keys) + " |",
+             "|" + "---|" * (2 + 2 * len(keys)),
+             f"| always the most common value | – | {cells(got[0][1]['by_key'], 'always_mode')} | {blind} |"]
+    lines += [f"| {name} | {_pct(f['whole'])} | {cells(f['by_key'], 'exact')} | {cells(f['by_key'], 'recall')} |"
+              for name, f in got]
+    return lines
 
 
 HELD_OUT = (("eval/reward_total", "reward (the run's terms)", 3), ("eval/paper_reward_total", "reward (T+F+R+M)", 3),
@@ -154,6 +184,7 @@ def results_table(runs: Path, val: Path, limit: int = 0, timings: dict | None = 
         other = scores.get("no_image") if variant == "image" else None
         lines.append(_row(name, scores[variant], other))
     lines += difference_lines(runs, samples)
+    lines += fact_lines(runs)
     if train is not None and train.is_file():
         lines += fit_table(read_samples(train), samples)
     lines += held_out_lines(runs / "grpo" / "train" / "eval.jsonl")

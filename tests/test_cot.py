@@ -253,6 +253,40 @@ def test_reasoning_accuracy_by_hand():
     assert reasoning_accuracy(samples[4:], preds) is None
 
 
+def test_fact_accuracy_by_hand():
+    from data.schema import PlanningSample
+    from drive_r1.recipes.evaluate import fact_accuracy
+
+    def sample(i, short):
+        return PlanningSample(id=f"s{i}", scene="x", images=[], ego_history=[[0.0, 0.0]] * 4,
+                              ego_status={"speed": 1.0}, command="FORWARD", future=[[0.0, 0.0]] * 6,
+                              future_mask=[1] * 6, meta_action={}, cot={"short": short, "long": ""})
+
+    red = "Light: red, 25 to 50 m ahead. Pedestrian: none. Lead: none. Lane: clear. Road: straight."
+    lead = "Light: none. Pedestrian: none. Lead: 10 to 25 m ahead, braking. Lane: clear. Road: bends left."
+    ped = "Light: none. Pedestrian: within 10 m ahead in the ego lane. Lead: none. Lane: clear. Road: straight."
+    samples = [sample(0, red + " The light ahead is red, so I slow to a stop."), sample(1, lead), sample(2, ped),
+               sample(3, "")]  # no reference fact line: not counted
+    preds = [{"id": "s0", "text": f"<think>{red} The light ahead is red, so I slow to a stop.</think>"},
+             # the lead clause dropped: only it is wrong, the clauses after it are found by their keys
+             {"id": "s1", "text": "<think>Light: none. Pedestrian: none. Lane: clear. Road: bends left.</think>"},
+             {"id": "s2", "text": ped},  # no <think>: the line does not open the reasoning, so nothing is stated
+             {"id": "s3", "text": f"<think>{red}</think>"}]
+    r = fact_accuracy(samples, preds)
+    assert r["n"] == 3 and r["whole"] == 1 / 3
+    want = {"Light": (2 / 3, 2 / 3, (1 + 1 / 2) / 2, 2), "Pedestrian": (2 / 3, 2 / 3, (1 + 0) / 2, 2),
+            "Lead": (1 / 3, 2 / 3, (1 / 2 + 0) / 2, 2), "Lane": (2 / 3, 1.0, 2 / 3, 1),
+            "Road": (2 / 3, 2 / 3, (1 / 2 + 1) / 2, 2)}
+    assert list(r["by_key"]) == list(want)  # in the fact line's order
+    for key, (exact, mode, recall, values) in want.items():
+        c = r["by_key"][key]
+        assert (c["exact"], c["always_mode"], c["recall"], c["values"]) == pytest.approx((exact, mode, recall, values)), key
+    # the first clause of a key counts, not a later repeat
+    twice = [{"id": "s0", "text": "<think>Light: none. Light: red, 25 to 50 m ahead.</think>"}]
+    assert fact_accuracy(samples[:1], twice)["by_key"]["Light"]["exact"] == 0.0
+    assert fact_accuracy(samples[3:], preds) is None
+
+
 def test_always_mode_by_hand():
     from data.schema import PlanningSample
     from drive_r1.recipes.qa_probe import always_mode

@@ -62,8 +62,13 @@ def test_every_artefact_exists(demo_run):
     for name in ("cot_long", "cot_short", "cot_mix", "grpo"):  # every CoT row reports its reasoning accuracy
         r = json.loads((runs / "eval" / name / "scores.json").read_text())["image"]["reasoning"]
         assert r["n"] == 8 and 0.0 <= r["decision"] <= r["cue"] <= 1.0
+        f = json.loads((runs / "eval" / name / "scores.json").read_text())["image"]["facts"]
+        assert f["n"] == 8 and list(f["by_key"]) == ["Light", "Pedestrian", "Lead", "Lane", "Road"]
+        assert all(0.0 <= c["exact"] <= 1.0 and 0.0 < c["always_mode"] <= 1.0 for c in f["by_key"].values())
     results = (runs / "results.md").read_text()
     assert "constant velocity" in results and "fast-and-slow + GRPO" in results
+    facts = [line for line in results.splitlines() if line.startswith("| always the most common value |")]
+    assert len(facts) == 1 and facts[0].count("|") == 13  # the fact-line table: 12 cells
     diffs = [line for line in results.splitlines() if line.startswith(("| GRPO minus", "| no-CoT SFT: no-image",
                                                                          "| Drive-R1"))]
     cell = re.compile(r"^(–|[+-]\d+\.\d+ \([+-]\d+\.\d+ to [+-]\d+\.\d+\)( \*)?)$")  # a value and its interval

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Sequence
 
@@ -20,7 +21,7 @@ import torch
 from tqdm import tqdm
 
 from data.args import non_negative_int, positive_int
-from data.cot import parse_decision
+from data.cot import FACT_KEYS, parse_decision, parse_fact_line
 from data.schema import PlanningSample, write_jsonl
 from data.text import TRAJ_OPEN, format_target
 from drive_r1.recipes.common import (
@@ -35,6 +36,7 @@ from drive_r1.recipes.common import (
     tokenizer_grammar,
     write_json,
 )
+from drive_r1.recipes.qa_probe import mean_recall
 from grpo_core.dist import DistEnv, barrier, init_distributed, shutdown
 from grpo_core.train_common import autocast
 from rewards import RewardConfig, reference_decisions
@@ -196,6 +198,9 @@ def evaluate(
         reasoning = reasoning_accuracy(samples, preds) if cot else None
         if reasoning is not None:
             results[variant]["reasoning"] = reasoning
+        facts = fact_accuracy(samples, preds) if cot else None
+        if facts is not None:
+            results[variant]["facts"] = facts
         results[variant]["seconds"] = time.perf_counter() - t0
         written[variant] = preds
     if len(results) == 2:
@@ -237,6 +242,49 @@ def reasoning_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict])
         return None
     said = {f: dict(sorted(row.items(), key=lambda kv: (-kv[1], kv[0]))) for f, row in sorted(said.items())}
     return {"n": n, "cue": cue / n, "decision": decision / n, "said": said}
+
+
+def fact_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict]) -> dict | None:
+    """How often a CoT's opening fact line states each reference fact, against what a blind model would score.
+
+    {n, whole, by_key: {key: {exact, always_mode, recall, values}}}: n counts the samples whose reference CoT opens with a
+    fact line (`data.cot.parse_fact_line`). whole is the share whose predicted line is the reference's, clause for
+    clause. For each key ("Light", "Pedestrian", ...): exact, the share whose prediction has that clause with the
+    reference's value (found by key, so a dropped clause costs only itself); always_mode, the share a model that
+    always writes the most common reference value would get; recall, the mean over reference values of the share of
+    their samples stated exactly, which is 1 / values (the number of reference values) or less for any model blind
+    to the fact. Perception read above
+    always_mode, and recall well above chance, show that the CoT states what the image shows. None when no
+    reference has a fact line (DriveLM text, say)."""
+    text = {p["id"]: p["text"] for p in preds}
+    n = whole = 0
+    hits: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(list))  # key -> ref value -> [0/1]
+    for s in samples:
+        ref = parse_fact_line((s.cot or {}).get("short", ""))
+        if not ref:
+            continue
+        n += 1
+        got = parse_fact_line(_think(text.get(s.id, "")))
+        whole += got == ref
+        stated = dict(reversed(got))  # the first clause of each key
+        for key, value in ref:
+            hits[key][value].append(int(stated.get(key) == value))
+    if n == 0:
+        return None
+    by_key = {}
+    for key in [k for k in FACT_KEYS if k in hits] + sorted(set(hits) - set(FACT_KEYS)):
+        values = hits[key]
+        total = sum(len(v) for v in values.values())
+        by_key[key] = {"exact": sum(sum(v) for v in values.values()) / total,
+                       "always_mode": Counter({v: len(h) for v, h in values.items()}).most_common(1)[0][1] / total,
+                       "recall": mean_recall(values), "values": len(values)}
+    return {"n": n, "whole": whole / n, "by_key": by_key}
+
+
+def _think(text: str) -> str:
+    """The reasoning of an answer, from its <think> on ("" without one): the fact line must open the reasoning."""
+    i = text.find("<think>")
+    return "" if i < 0 else text[i:]
 
 
 def grounding_gap(with_image: dict, without: dict) -> dict[str, float | None]:
@@ -299,6 +347,12 @@ def main(argv: list[str]) -> int:
         if "reasoning" in r:
             print(f"reasoning ({r['reasoning']['n']} samples): the CoT names the reference's cue in "
                   f"{100 * r['reasoning']['cue']:.1f}%, its cue and action in {100 * r['reasoning']['decision']:.1f}%")
+        if "facts" in r:
+            f = r["facts"]
+            print(f"facts ({f['n']} samples): the CoT's fact line is the reference's in {100 * f['whole']:.1f}%; "
+                  "by clause, exact (always the most common value; mean recall over values): "
+                  + ", ".join(f"{k} {100 * c['exact']:.1f}% ({100 * c['always_mode']:.1f}%; {100 * c['recall']:.1f}%)"
+                              for k, c in f["by_key"].items()))
     if "gap" in results:
         gap = results["gap"]
         print(f"\nvisual-grounding gap (no-image minus image): L2 avg {_signed(gap['l2_avg'])} m, "
