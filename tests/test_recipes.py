@@ -102,6 +102,32 @@ def test_the_planner_text_format_travels_with_the_checkpoint(world, tmp_path):
     assert old.waypoint_decimals == 2 and not old.cv_plan_prompt
 
 
+def test_image_dropout_blanks_the_same_samples_in_stage_1_and_stage_2(world):
+    """image_dropout shows a fixed share of samples blank images (zeros, the ImageNet mean after normalisation)
+    with their true targets, in the QA stage as in the planning stage, and the same samples in both for one seed."""
+    from drive_r1.recipes.sft import SFTRecipe, build_examples
+
+    samples = read_samples(world / "train.jsonl")
+    model, tok = build_or_load(ModelSection(init=str(world / "init" / "model")), [])
+
+    def blank_ids(stage, dropout, seed=0):
+        recipe = SFTRecipe(stage=stage, target="none", image_dropout=dropout)
+        recipe.train.seed = seed
+        examples = build_examples(recipe, samples, tok, model)
+        assert len({e[0].sample.id for e in examples}) == len(samples)
+        for prompt, *_ in examples:
+            pix = prompt.pixels()
+            assert pix is not None and pix.shape[0] == len(prompt.sample.images)
+        return {p.sample.id for p, *_ in examples if not p.pixels().abs().sum()}
+
+    assert blank_ids("qa", 0.0) == set() and blank_ids("plan", 0.0) == set()
+    half = blank_ids("qa", 0.5)
+    assert 0 < len(half) < len(samples)  # 12 samples: all or none blank at 0.5 has odds 2 x 2^-12
+    assert blank_ids("plan", 0.5) == half
+    assert blank_ids("qa", 1.0) == {s.id for s in samples}
+    assert blank_ids("qa", 0.5, seed=1) != half  # the seed draws another set
+
+
 def stage0_error(world, tmp_path, setting, *needles):
     """`train sft` of the micro stage-0 preset with one --set fails in one line naming `needles`, writing nothing."""
     one_line_error(cli("train", "sft", "--config", "configs/micro/stage0_vision.toml", "--set",

@@ -60,10 +60,14 @@ class SFTRecipe:
     out: str = ""  # run directory: model/, config.toml, train/metrics.jsonl
     stage: str = "plan"  # vision (stage 0: ViT detectors) | qa (stage-1 domain QA) | plan (trajectory targets)
     target: str = "mix"  # for stage plan: none | short | long | mix (per-sample cot_mode)
-    # Fraction of planning examples shown blank images. A VLM pretrained on text has seen prompts without
-    # images; a model trained from scratch has not, and a blank image would then measure its robustness to an
-    # unseen input rather than how much it relies on what it sees. 0 turns it off.
-    image_dropout: float = 0.0  # stage plan: fraction of examples shown blank images (0 = off)
+    # Fraction of samples shown blank images, with their true targets (the same samples every epoch). A VLM
+    # pretrained on text has seen prompts without images; a model trained from scratch has not, and a blank image
+    # would then measure its robustness to an unseen input rather than how much it relies on what it sees. In stage
+    # 1 (qa) it teaches that a blank image shows nothing: without it the 2026-12-25 demo's stage-1 model got a
+    # blank image's "Is there a stopped obstacle in your lane?" wrong in 97 % of val scenes (84 % are "no"), and
+    # its short-only, fast-and-slow and GRPO rows wrote "Lane: blocked" for 83-89 % of blank val scenes
+    # (docs/EXPERIMENTS.md, "A blank image reads as a wall"). 0 turns it off.
+    image_dropout: float = 0.0  # stages qa and plan: fraction of samples shown blank images (0 = off)
     # Stage 0 only: weigh each answer's loss by (its count in the training QA)^-vision_balance within its question,
     # so rare facts (a pedestrian in the road, a blocked lane) are not drowned by "no". 0: plain cross-entropy.
     vision_balance: float = 0.0  # stage vision: answer loss weight (its count)^-vision_balance per question; 0 = off
@@ -129,18 +133,20 @@ def cap_examples(examples: list[tuple], max_len: int) -> tuple[list[tuple], int,
     return kept, cut, dropped
 
 
-def qa_examples(s, tok, images: ImageStore, per_tile: int, pair_weight: dict, max_len: int) -> list[tuple]:
+def qa_examples(s, tok, images: ImageStore, per_tile: int, pair_weight: dict, max_len: int,
+                image_mode: str = "real") -> list[tuple]:
     """Stage-1 examples of sample `s`: all its questions in one turn, or, where that turn would pass `max_len`
-    tokens, its questions halved (in order) until each part fits or is one question. Every part shows the images."""
+    tokens, its questions halved (in order) until each part fits or is one question. Every part shows the images
+    (blank ones with image_mode "blank")."""
     prompt = DrivePrompt(encode_prompt(tok, qa_messages(s), images.image_tokens(s, per_tile)), None, s,
-                         images if s.images else None)
+                         images if s.images else None, image_mode)
     example = (prompt, *qa_target(tok, s, pair_weight)) if pair_weight else \
         (prompt, completion_ids(tok, qa_answer_text(s)))
     if len(prompt.input_ids) + len(example[1]) <= max_len or len(s.qa) < 2:
         return [example]
     half = len(s.qa) // 2
     return [e for part in (s.qa[:half], s.qa[half:])
-            for e in qa_examples(replace(s, qa=part), tok, images, per_tile, pair_weight, max_len)]
+            for e in qa_examples(replace(s, qa=part), tok, images, per_tile, pair_weight, max_len, image_mode)]
 
 
 def build_examples(recipe: SFTRecipe, samples, tok, model, say: bool = False) -> list[tuple]:
@@ -154,9 +160,10 @@ def build_examples(recipe: SFTRecipe, samples, tok, model, say: bool = False) ->
     pair_weight = answer_weights(samples, recipe.qa_balance) if recipe.stage == "qa" and recipe.qa_balance else {}
     split = 0
     for s in samples:
+        blank = random.Random(f"{recipe.train.seed}:{s.id}").random() < recipe.image_dropout
         if recipe.stage == "qa":
             if s.qa:
-                parts = qa_examples(s, tok, images, n_img, pair_weight, max_len)
+                parts = qa_examples(s, tok, images, n_img, pair_weight, max_len, "blank" if blank else "real")
                 split += len(parts) > 1
                 examples += parts
             continue
@@ -168,7 +175,6 @@ def build_examples(recipe: SFTRecipe, samples, tok, model, say: bool = False) ->
                     "data written by `drive-r1 data fast-slow`"
                 )
             mode = s.cot_mode
-        blank = random.Random(f"{recipe.train.seed}:{s.id}").random() < recipe.image_dropout
         prompt = plan_prompt(s, tok, model, images, cot=mode != "none", image_mode="blank" if blank else "real")
         examples.append((prompt, completion_ids(tok, format_target(s, mode, model.cfg.waypoint_decimals))))
     if not examples:
