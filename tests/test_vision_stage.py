@@ -12,6 +12,9 @@ from data.schema import PlanningSample
 from drive_r1.recipes.common import ImageStore, ModelSection, build_or_load, completion_ids, qa_answer_text
 from drive_r1.recipes.sft import qa_target
 from drive_r1.recipes.vision import (
+    DetectorTasks,
+    answer_priors,
+    blank_pairs,
     TokenDetectors,
     answer_weights,
     balance_weights,
@@ -147,6 +150,37 @@ def test_vision_stage_learns_what_the_images_show_and_leaves_the_lm(colour_world
     assert all(torch.equal(v, lm_before[k]) for k, v in model.language_model.state_dict().items())
     assert all(p.requires_grad for p in model.language_model.parameters())  # handed back trainable
     assert any(not torch.equal(v, vit_before[k]) for k, v in model.vision_model.state_dict().items())
+
+
+def test_answer_priors_and_blank_pairs_by_hand():
+    tasks = DetectorTasks(questions=(("Colour?",), ("Big?",), ("Never asked?",)),
+                          answers=(("green", "red"), ("no", "yes"), ("a", "b")))
+    labels = [[(0, 1), (1, 2)], [(0, 1)], [(0, 0), (1, 2)], [(0, 1)]]  # red 3, green 1; "no" twice, "yes" never
+    priors = answer_priors(tasks, labels)
+    assert priors.tolist() == [0.25, 0.75, 1.0, 0.0, 0.0, 0.0]
+    # every task asked in training, every answer it has seen, weighted by its prior
+    assert blank_pairs(tasks, priors, 3) == [(3, 0, 0, 0.25), (3, 0, 1, 0.75), (3, 1, 2, 1.0)]
+
+
+def blank_stage(colour_world, blank):
+    """Stage 0 on 24 red and 8 green images (prior 0.75 / 0.25), `blank` of them shown blank."""
+    torch.manual_seed(0)
+    model, _ = build_or_load(ModelSection(preset="micro", vocab_size=512), ["Colour? red green"] * 4)
+    red = [s for s in colour_world if s.qa[0]["a"] == "red"]
+    green = [s for s in colour_world if s.qa[0]["a"] == "green"]
+    cfg = SFTConfig(steps=40, batch_size=16, micro_batch_size=8, lr=3e-3, warmup_steps=2, progress=False)
+    store = ImageStore(model.cfg.vision.image_size)
+    return vision_train(model, red[:18] + green[:6], store.pixels, detector_tasks(colour_world), cfg,
+                        init_distributed("cpu"), val=red[18:] + green[18:], blank=blank)[-1]
+
+
+def test_a_blank_stage_reads_a_blank_image_as_the_answer_prior(colour_world):
+    """With `blank`, a blank image's detector answers approach the answer prior (KL near 0) and the real images
+    are still read; without it the blank image reads as one colour."""
+    plain, blanked = blank_stage(colour_world, 0.0), blank_stage(colour_world, 0.5)
+    assert plain["val/accuracy"] == 1.0 and blanked["val/accuracy"] == 1.0
+    assert blanked["val/blank_kl"] < 0.05 < plain["val/blank_kl"], (blanked["val/blank_kl"], plain["val/blank_kl"])
+    assert math.isfinite(blanked["train/loss"]) and 0.0 <= blanked["train/accuracy"] <= 1.0
 
 
 def test_samples_with_different_cameras_are_an_error_naming_one(colour_world):

@@ -60,14 +60,15 @@ class SFTRecipe:
     out: str = ""  # run directory: model/, config.toml, train/metrics.jsonl
     stage: str = "plan"  # vision (stage 0: ViT detectors) | qa (stage-1 domain QA) | plan (trajectory targets)
     target: str = "mix"  # for stage plan: none | short | long | mix (per-sample cot_mode)
-    # Fraction of samples shown blank images, with their true targets (the same samples every epoch). A VLM
+    # Fraction of samples shown blank images, with their true targets (the same samples every epoch, and the same
+    # in every stage of one seed); in stage 0 (vision) a blank image's targets are the answers' priors. A VLM
     # pretrained on text has seen prompts without images; a model trained from scratch has not, and a blank image
     # would then measure its robustness to an unseen input rather than how much it relies on what it sees. In stage
     # 1 (qa) it teaches that a blank image shows nothing: without it the 2026-12-25 demo's stage-1 model got a
     # blank image's "Is there a stopped obstacle in your lane?" wrong in 97 % of val scenes (84 % are "no"), and
     # its short-only, fast-and-slow and GRPO rows wrote "Lane: blocked" for 83-89 % of blank val scenes
     # (docs/EXPERIMENTS.md, "A blank image reads as a wall"). 0 turns it off.
-    image_dropout: float = 0.0  # stages qa and plan: fraction of samples shown blank images (0 = off)
+    image_dropout: float = 0.0  # stages vision, qa and plan: fraction of samples shown blank images (0 = off)
     # Stage 0 only: weigh each answer's loss by (its count in the training QA)^-vision_balance within its question,
     # so rare facts (a pedestrian in the road, a blocked lane) are not drowned by "no". 0: plain cross-entropy.
     vision_balance: float = 0.0  # stage vision: answer loss weight (its count)^-vision_balance per question; 0 = off
@@ -227,7 +228,8 @@ def run(recipe: SFTRecipe) -> list[dict]:
             raise ConfigError(f"{recipe.data.train}: no QA question with a small answer set for stage 'vision'")
         images = ImageStore.for_model(model)
         note_recipe(recipe, given_out_dir, env)  # every check passed: the run writes from here on
-        history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance)
+        history = vision_train(model, samples, images.pixels, tasks, recipe.train, env, val, recipe.vision_balance,
+                               recipe.image_dropout)
     else:
         examples = fit_length(recipe, build_examples(recipe, samples, tok, model, env.is_main), model,
                               env.is_main)
@@ -246,7 +248,8 @@ def main(argv: list[str]) -> int:
     if rank_zero() and history and recipe.stage == "vision":
         last = history[-1]
         seen = (f"; val detector accuracy {100 * last['val/accuracy']:.1f}% (always the most common answer "
-                f"{100 * last['val/always_mode']:.1f}%)") if "val/accuracy" in last else ""
+                f"{100 * last['val/always_mode']:.1f}%); a blank image's answers against the answer prior: KL "
+                f"{last['val/blank_kl']:.3f} nats a question") if "val/accuracy" in last else ""
         print(f"sft vision: {len(history)} steps, loss {history[0]['train/loss']:.3f} -> {last['train/loss']:.3f}, "
               f"train detector accuracy {100 * last['train/accuracy']:.1f}%{seen}; model in {recipe.out}/model")
         for key in sorted(k for k in last if k.startswith("val/accuracy/")):

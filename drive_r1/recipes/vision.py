@@ -23,6 +23,7 @@ front at 65 % (66 %); with phrasings merged, 400 stage-1 steps read 97, 84 and 7
 from __future__ import annotations
 
 import math
+import random
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -142,16 +143,20 @@ def _pair_logits(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tens
 
 
 def detector_loss(logits: torch.Tensor, rows: torch.Tensor, questions: torch.Tensor, targets: torch.Tensor,
-                  offsets: Sequence[int],
-                  class_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  offsets: Sequence[int], class_weight: torch.Tensor | None = None,
+                  pair_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Summed cross-entropy of each (sample, task) pair over that task's classes only (each pair weighted by
-    `class_weight` [C] of its target when given), and the count of pairs whose arg-max is right.
+    `pair_weight` [P] when given, else by `class_weight` [C] of its target when given), and the count of pairs
+    whose arg-max is right.
 
     logits [B, C] flat over all tasks' classes; rows, questions, targets [P]: the pair's sample row, task index and
     flat target class; offsets [Q + 1] from DetectorTasks.offsets."""
     z = _pair_logits(logits, rows, questions, offsets)  # [P, C]
     ce = nn.functional.cross_entropy(z, targets, reduction="none")  # [P]
-    loss = (ce * class_weight[targets]).sum() if class_weight is not None else ce.sum()
+    if pair_weight is not None:
+        loss = (ce * pair_weight).sum()
+    else:
+        loss = (ce * class_weight[targets]).sum() if class_weight is not None else ce.sum()
     right = (z.argmax(dim=1) == targets).sum()
     return loss, right
 
@@ -183,6 +188,29 @@ def answer_weights(samples: Sequence[PlanningSample], power: float) -> dict[tupl
             for k, a in enumerate(tasks.answers[i])}
 
 
+def answer_priors(tasks: DetectorTasks, labels: Sequence[list[tuple[int, int]]]) -> torch.Tensor:
+    """[C] float32: each answer's share of its task's pairs in `labels` (each task's entries sum to 1, or are all 0
+    for a task never asked). A blank image's target in stage 0: it shows no evidence for any answer, so the
+    detectors should score each as often as it comes up (`vision_train`'s `blank`)."""
+    counts = torch.zeros(tasks.offsets[-1], dtype=torch.float64)
+    for lab in labels:
+        for _, t in lab:
+            counts[t] += 1
+    for a, b in zip(tasks.offsets[:-1], tasks.offsets[1:]):
+        tot = float(counts[a:b].sum())
+        if tot > 0:
+            counts[a:b] /= tot
+    return counts.float()
+
+
+def blank_pairs(tasks: DetectorTasks, priors: torch.Tensor, row: int) -> list[tuple[int, int, int, float]]:
+    """[(row, task, flat class, weight)] for a blank image in batch row `row`: every task, every answer with a
+    nonzero prior, weighted by it: summed, the cross-entropy of each task's logits against its answer prior."""
+    off = tasks.offsets
+    return [(row, q, t, float(priors[t])) for q in range(len(tasks.questions))
+            for t in range(off[q], off[q + 1]) if priors[t] > 0]
+
+
 def class_weights(tasks: DetectorTasks, labels: Sequence[list[tuple[int, int]]], power: float) -> torch.Tensor:
     """[C] `balance_weights` of the flat classes, counted over each sample's `DetectorTasks.labels`."""
     counts = Counter(t for lab in labels for _, t in lab)
@@ -208,9 +236,14 @@ class VisionStage(nn.Module):
 
 
 def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: DetectorTasks, cfg: SFTConfig,
-                 env: DistEnv, val: Sequence[PlanningSample] = (), balance: float = 0.0) -> list[dict[str, float]]:
+                 env: DistEnv, val: Sequence[PlanningSample] = (), balance: float = 0.0,
+                 blank: float = 0.0) -> list[dict[str, float]]:
     """Train the vision encoder of `model` on the detector tasks. `pixels(sample)` gives [n_cameras, 3, S, S].
-    `balance`: the power of `balance_weights` (0: plain cross-entropy).
+    `balance`: the power of `balance_weights` (0: plain cross-entropy). `blank`: the share of samples (a fixed set,
+    drawn as the SFT stages' image_dropout draws it, from cfg.seed and the sample id) shown blank images (zeros, the
+    ImageNet mean after normalisation), every task's target then its answer prior (`answer_priors`): a blank image
+    says nothing. The LM stages on a ViT never shown one read a blank image as a stopped obstacle
+    (docs/EXPERIMENTS.md, "A blank image reads as a wall").
 
     Returns the per-step metrics (reduced over ranks); with `val`, the last step's metrics also hold the detector
     accuracy on it (`val/accuracy`) and the always-most-common-answer rate (`val/always_mode`)."""
@@ -237,28 +270,45 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     lo, hi = shard_range(cfg.batch_size, env)
     offsets = tasks.offsets
     class_weight = class_weights(tasks, [lab for _, lab in labelled], balance).to(device)
+    priors = answer_priors(tasks, [lab for _, lab in labelled])
+    blanked = {s.id for s, _ in labelled if blank and random.Random(f"{cfg.seed}:{s.id}").random() < blank}
     history: list[dict[str, float]] = []
 
+    def n_pairs_of(items) -> int:  # a blank sample counts once per task, as its targets sum to 1 per task
+        return sum(len(tasks.questions) if s.id in blanked else len(lab) for s, lab in items)
+
     def batch(items):
-        rows, qs, ts = [], [], []
-        for r, (_, lab) in enumerate(items):
-            for q, t in lab:
-                rows.append(r), qs.append(q), ts.append(t)
-        px = torch.cat([pixels(s) for s, _ in items]).to(device)
-        return px, *(torch.tensor(v, device=device) for v in (rows, qs, ts))
+        """Pixels, the real pairs (rows, tasks, targets) and the blank pairs (rows, tasks, targets, weights)."""
+        real: list[tuple] = []
+        soft: list[tuple] = []
+        for r, (s, lab) in enumerate(items):
+            if s.id in blanked:
+                soft += blank_pairs(tasks, priors, r)
+            else:
+                real += [(r, q, t) for q, t in lab]
+        px = torch.cat([torch.zeros_like(pixels(s)) if s.id in blanked else pixels(s) for s, _ in items]).to(device)
+
+        def columns(pairs, n, dtypes):
+            return [torch.tensor([p[i] for p in pairs], dtype=d, device=device) for i, d in zip(range(n), dtypes)]
+
+        return px, columns(real, 3, [torch.long] * 3), columns(soft, 4, [torch.long] * 3 + [torch.float32])
 
     stage.train()
     while run.step < cfg.steps:
         t0 = time.perf_counter()
         order = stream_take(len(labelled), run.cursor, cfg.batch_size, cfg.seed)[lo:hi]
         items = [labelled[i] for i in order]
-        n_pairs = reduce_sums(env, {"pairs": sum(len(lab) for _, lab in items)})["pairs"]
+        counted = reduce_sums(env, {"pairs": n_pairs_of(items),
+                                    "real": sum(len(lab) for s, lab in items if s.id not in blanked)})
+        n_pairs = counted["pairs"]
         loss_sum = right_sum = 0.0
         for k in range(0, len(items), cfg.micro_batch_size):
-            px, rows, qs, ts = batch(items[k : k + cfg.micro_batch_size])
+            px, (rows, qs, ts), (b_rows, b_qs, b_ts, b_w) = batch(items[k : k + cfg.micro_batch_size])
             with autocast(device, cfg.bf16):
                 logits = stage(px, n_images)
             loss, right = detector_loss(logits, rows, qs, ts, offsets, class_weight)
+            if len(b_rows):
+                loss = loss + detector_loss(logits, b_rows, b_qs, b_ts, offsets, pair_weight=b_w)[0]
             (loss / n_pairs).backward()
             loss_sum += float(loss.detach())
             right_sum += float(right)
@@ -267,13 +317,15 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
         run.guard.record(skipped, run.step + 1)
         r = reduce_sums(env, {"loss": loss_sum, "right": right_sum})
         dt = time.perf_counter() - t0
-        metrics = {"train/loss": r["loss"] / max(n_pairs, 1.0), "train/accuracy": r["right"] / max(n_pairs, 1.0),
+        metrics = {"train/loss": r["loss"] / max(n_pairs, 1.0),
+                   "train/accuracy": r["right"] / max(counted["real"], 1.0),  # of the real images' pairs
                    "train/pairs": n_pairs, "train/grad_norm": norm, "train/lr": lr, "train/skipped": float(skipped),
                    "perf/step_s": dt}
         run.step += 1
         run.cursor += cfg.batch_size
         if run.step == cfg.steps and val:
             metrics.update(detector_accuracy(stage, val, pixels, tasks, n_images, cfg))
+            metrics["val/blank_kl"] = blank_kl(stage, torch.zeros_like(pixels(val[0])), tasks, priors, n_images, cfg)
         run.logger.log(run.step, metrics)
         history.append(metrics)
         maybe_save(run, stage, optimizer, scheduler, None)
@@ -281,6 +333,24 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     for p, g in zip(model.language_model.parameters(), lm_grad):  # the caller's model as it was given, LM-wise
         p.requires_grad_(g)
     return history
+
+
+def blank_kl(stage: VisionStage, blank_pixels: torch.Tensor, tasks: DetectorTasks, priors: torch.Tensor,
+             n_images: int, cfg: SFTConfig) -> float:
+    """Mean over the tasks asked in training of KL(answer prior || the detectors' softmax on a blank image), nats:
+    0 when a blank image reads as no evidence, large when it reads as some answer (an obstacle, say)."""
+    device = stage.detectors.proj.weight.device
+    stage.eval()
+    with torch.no_grad(), autocast(device, cfg.bf16):
+        logits = stage(blank_pixels.to(device), n_images)[0].float().cpu()  # [C]
+    stage.train()
+    kls = []
+    for a, b in zip(tasks.offsets[:-1], tasks.offsets[1:]):
+        p = priors[a:b]
+        if float(p.sum()) > 0:
+            logq = torch.log_softmax(logits[a:b], 0)
+            kls.append(float((p * (torch.log(p.clamp(min=1e-12)) - logq)).where(p > 0, torch.zeros(())).sum()))
+    return sum(kls) / max(len(kls), 1)
 
 
 def detector_accuracy(stage: VisionStage, samples, pixels, tasks: DetectorTasks, n_images: int, cfg: SFTConfig,
