@@ -63,11 +63,10 @@ class SFTRecipe:
     # Fraction of samples shown blank images, with their true targets (the same samples every epoch, and the same
     # in every stage of one seed); in stage 0 (vision) a blank image's targets are the answers' priors. A VLM
     # pretrained on text has seen prompts without images; a model trained from scratch has not, and a blank image
-    # would then measure its robustness to an unseen input rather than how much it relies on what it sees. In stage
-    # 1 (qa) it teaches that a blank image shows nothing: without it the 2026-12-25 demo's stage-1 model got a
-    # blank image's "Is there a stopped obstacle in your lane?" wrong in 97 % of val scenes (84 % are "no"), and
-    # its short-only, fast-and-slow and GRPO rows wrote "Lane: blocked" for 83-89 % of blank val scenes
-    # (docs/EXPERIMENTS.md, "A blank image reads as a wall"). 0 turns it off.
+    # would then measure its robustness to an unseen input rather than how much it relies on what it sees.
+    # tiny-vision sets it in stage 2 only. In stages 0 and 1 too, a blank image read as no evidence there, but the
+    # CoT rows still wrote "Lane: blocked" for blank images (docs/EXPERIMENTS.md, "A blank image reads as a
+    # wall"). 0 turns it off.
     image_dropout: float = 0.0  # stages vision, qa and plan: fraction of samples shown blank images (0 = off)
     # Stage 0 only: weigh each answer's loss by (its count in the training QA)^-vision_balance within its question,
     # so rare facts (a pedestrian in the road, a blocked lane) are not drowned by "no". 0: plain cross-entropy.
