@@ -65,8 +65,8 @@ class SFTRecipe:
     # pretrained on text has seen prompts without images; a model trained from scratch has not, and a blank image
     # would then measure its robustness to an unseen input rather than how much it relies on what it sees.
     # tiny-vision sets it in stage 2 only. In stages 0 and 1 too, a blank image read as no evidence there, but the
-    # CoT rows still wrote "Lane: blocked" for blank images (docs/EXPERIMENTS.md, "A blank image reads as a
-    # wall"). 0 turns it off.
+    # CoT rows still wrote "Lane: blocked" for blank images (docs/EXPERIMENTS.md, "Blank images and a blocked
+    # lane"). 0 turns it off.
     image_dropout: float = 0.0  # stages vision, qa and plan: fraction of samples shown blank images (0 = off)
     # Stage 0 only: weigh each answer's loss by (its count in the training QA)^-vision_balance within its question,
     # so rare facts (a pedestrian in the road, a blocked lane) are not drowned by "no". 0: plain cross-entropy.

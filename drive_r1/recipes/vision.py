@@ -242,11 +242,13 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     `balance`: the power of `balance_weights` (0: plain cross-entropy). `blank`: the share of samples (a fixed set,
     drawn as the SFT stages' image_dropout draws it, from cfg.seed and the sample id) shown blank images (zeros, the
     ImageNet mean after normalisation), every task's target then its answer prior (`answer_priors`): a blank image
-    says nothing. The LM stages on a ViT never shown one read a blank image as a stopped obstacle
-    (docs/EXPERIMENTS.md, "A blank image reads as a wall").
+    says nothing. On a ViT never shown one, the demo's stage-1 model read a blank image as a stopped obstacle; with
+    it, as no evidence, though the ViT then lost the real obstacles (docs/EXPERIMENTS.md, "Blank images and a
+    blocked lane"; off in every preset).
 
     Returns the per-step metrics (reduced over ranks); with `val`, the last step's metrics also hold the detector
-    accuracy on it (`val/accuracy`) and the always-most-common-answer rate (`val/always_mode`)."""
+    accuracy on it (`val/accuracy`), the always-most-common-answer rate (`val/always_mode`) and a blank image's KL
+    to the answer priors (`val/blank_kl`, `blank_kl`)."""
     cfg.validate()
     task_of = tasks.task_of()
     labelled = [(s, tasks.labels(s, task_of)) for s in samples]
