@@ -13,11 +13,11 @@ from drive_r1.recipes.common import ImageStore, ModelSection, build_or_load, com
 from drive_r1.recipes.sft import qa_target
 from drive_r1.recipes.vision import (
     DetectorTasks,
-    answer_priors,
-    blank_pairs,
     TokenDetectors,
+    answer_priors,
     answer_weights,
     balance_weights,
+    blank_pairs,
     detector_loss,
     detector_tasks,
     vision_train,

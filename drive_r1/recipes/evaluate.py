@@ -247,14 +247,13 @@ def reasoning_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict])
 def fact_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict]) -> dict | None:
     """How often a CoT's opening fact line states each reference fact, against what a blind model would score.
 
-    {n, whole, by_key: {key: {exact, always_mode, recall, values}}}: n counts the samples whose reference CoT opens with a
-    fact line (`data.cot.parse_fact_line`). whole is the share whose predicted line is the reference's, clause for
-    clause. For each key ("Light", "Pedestrian", ...): exact, the share whose prediction has that clause with the
-    reference's value (found by key, so a dropped clause costs only itself); always_mode, the share a model that
-    always writes the most common reference value would get; recall, the mean over reference values of the share of
-    their samples stated exactly, which is 1 / values (the number of reference values) or less for any model blind
-    to the fact. Perception read above
-    always_mode, and recall well above chance, show that the CoT states what the image shows. None when no
+    {n, whole, by_key: {key: {exact, always_mode, recall, values}}}. n counts the samples whose reference CoT opens
+    with a fact line (`data.cot.parse_fact_line`); whole is the share whose predicted line is the reference's,
+    clause for clause. Per key ("Light", "Pedestrian", ...): exact, the share whose prediction has that clause with
+    the reference's value (found by key, so a dropped clause costs only itself); always_mode, the share a model
+    that always writes the most common reference value gets; recall, the mean over the reference values of the
+    share of their samples stated exactly; values, how many reference values there are. A model blind to the fact
+    scores at most always_mode and 1 / values, so a CoT above both states what the image shows. None when no
     reference has a fact line (DriveLM text, say)."""
     text = {p["id"]: p["text"] for p in preds}
     n = whole = 0

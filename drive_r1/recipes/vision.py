@@ -290,10 +290,10 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
                 real += [(r, q, t) for q, t in lab]
         px = torch.cat([torch.zeros_like(pixels(s)) if s.id in blanked else pixels(s) for s, _ in items]).to(device)
 
-        def columns(pairs, n, dtypes):
-            return [torch.tensor([p[i] for p in pairs], dtype=d, device=device) for i, d in zip(range(n), dtypes)]
+        def columns(pairs, dtypes):  # [(a, b, ...)] -> [tensor of the a's, of the b's, ...]
+            return [torch.tensor([p[i] for p in pairs], dtype=d, device=device) for i, d in enumerate(dtypes)]
 
-        return px, columns(real, 3, [torch.long] * 3), columns(soft, 4, [torch.long] * 3 + [torch.float32])
+        return px, columns(real, [torch.long] * 3), columns(soft, [torch.long] * 3 + [torch.float32])
 
     stage.train()
     while run.step < cfg.steps:
@@ -351,7 +351,7 @@ def blank_kl(stage: VisionStage, blank_pixels: torch.Tensor, tasks: DetectorTask
         p = priors[a:b]
         if float(p.sum()) > 0:
             logq = torch.log_softmax(logits[a:b], 0)
-            kls.append(float((p * (torch.log(p.clamp(min=1e-12)) - logq)).where(p > 0, torch.zeros(())).sum()))
+            kls.append(float((p * (torch.log(p.clamp(min=1e-12)) - logq)).sum()))  # 0 log 0 = 0
     return sum(kls) / max(len(kls), 1)
 
 
