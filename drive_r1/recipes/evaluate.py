@@ -4,7 +4,9 @@ Generates greedily on the samples, writes the predictions JSONL (the input of `d
 paper-layout table. `--no-image` removes the visual information: by default each camera image is replaced by a
 blank one (the ImageNet-mean colour, 0 after normalisation), so the prompt keeps its form and only what the
 images show is gone; `--image-mode drop` removes the image tokens instead. `--both` runs with and without images
-and reports the visual-grounding gap (no-image minus image, for L2 Avg and collision Avg).
+and reports the visual-grounding gap (no-image minus image, for L2 Avg and collision Avg). For a CoT model it
+also reports how often the reasoning names the reference's cue (`reasoning_accuracy`) and states each fact of
+the reference's opening fact line (`fact_accuracy`), beside what a blind model would score.
 """
 
 from __future__ import annotations
