@@ -274,6 +274,8 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     class_weight = class_weights(tasks, [lab for _, lab in labelled], balance).to(device)
     priors = answer_priors(tasks, [lab for _, lab in labelled])
     blanked = {s.id for s, _ in labelled if blank and random.Random(f"{cfg.seed}:{s.id}").random() < blank}
+    size = model.cfg.vision.image_size
+    blank_px = torch.zeros(n_images, 3, size, size)  # one tile a camera in stage 0; no file read
     history: list[dict[str, float]] = []
 
     def n_pairs_of(items) -> int:  # a blank sample counts once per task, as its targets sum to 1 per task
@@ -288,7 +290,7 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
                 soft += blank_pairs(tasks, priors, r)
             else:
                 real += [(r, q, t) for q, t in lab]
-        px = torch.cat([torch.zeros_like(pixels(s)) if s.id in blanked else pixels(s) for s, _ in items]).to(device)
+        px = torch.cat([blank_px if s.id in blanked else pixels(s) for s, _ in items]).to(device)
 
         def columns(pairs, dtypes):  # [(a, b, ...)] -> [tensor of the a's, of the b's, ...]
             return [torch.tensor([p[i] for p in pairs], dtype=d, device=device) for i, d in enumerate(dtypes)]
@@ -327,7 +329,7 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
         run.cursor += cfg.batch_size
         if run.step == cfg.steps and val:
             metrics.update(detector_accuracy(stage, val, pixels, tasks, n_images, cfg))
-            metrics["val/blank_kl"] = blank_kl(stage, torch.zeros_like(pixels(val[0])), tasks, priors, n_images, cfg)
+            metrics["val/blank_kl"] = blank_kl(stage, blank_px, tasks, priors, n_images, cfg)
         run.logger.log(run.step, metrics)
         history.append(metrics)
         maybe_save(run, stage, optimizer, scheduler, None)
