@@ -163,7 +163,7 @@ def test_answer_priors_and_blank_pairs_by_hand():
 
 
 def blank_stage(colour_world, blank):
-    """Stage 0 on 24 red and 8 green images (prior 0.75 / 0.25), `blank` of them shown blank."""
+    """Stage 0 on 18 red and 6 green images (prior 0.75 / 0.25), `blank` of them shown blank."""
     torch.manual_seed(0)
     model, _ = build_or_load(ModelSection(preset="micro", vocab_size=512), ["Colour? red green"] * 4)
     red = [s for s in colour_world if s.qa[0]["a"] == "red"]

@@ -43,6 +43,7 @@ from grpo_core.dist import DistEnv, barrier, init_distributed, shutdown
 from grpo_core.train_common import autocast
 from rewards import RewardConfig, reference_decisions
 from rewards.cli import markdown_table, score_predictions
+from rewards.parse import parse_output
 from vlm import VLM, SamplingParams, Tokenizer, load_pretrained
 
 
@@ -265,7 +266,7 @@ def fact_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict]) -> d
         if not ref:
             continue
         n += 1
-        got = parse_fact_line(_think(text.get(s.id, "")))
+        got = parse_fact_line(parse_output(text.get(s.id, "")).think or "")  # as the facts reward reads it
         whole += got == ref
         stated = dict(reversed(got))  # the first clause of each key
         for key, value in ref:
@@ -280,12 +281,6 @@ def fact_accuracy(samples: Sequence[PlanningSample], preds: Sequence[dict]) -> d
                        "always_mode": Counter({v: len(h) for v, h in values.items()}).most_common(1)[0][1] / total,
                        "recall": mean_recall(values), "values": len(values)}
     return {"n": n, "whole": whole / n, "by_key": by_key}
-
-
-def _think(text: str) -> str:
-    """The reasoning of an answer, from its <think> on ("" without one): the fact line must open the reasoning."""
-    i = text.find("<think>")
-    return "" if i < 0 else text[i:]
 
 
 def grounding_gap(with_image: dict, without: dict) -> dict[str, float | None]:

@@ -276,10 +276,11 @@ def vision_train(model: VLM, samples: Sequence[PlanningSample], pixels, tasks: D
     blanked = {s.id for s, _ in labelled if blank and random.Random(f"{cfg.seed}:{s.id}").random() < blank}
     size = model.cfg.vision.image_size
     blank_px = torch.zeros(n_images, 3, size, size)  # one tile a camera in stage 0; no file read
+    per_blank = float(priors.sum())  # the tasks with a prior: each task's priors sum to 1
     history: list[dict[str, float]] = []
 
-    def n_pairs_of(items) -> int:  # a blank sample counts once per task, as its targets sum to 1 per task
-        return sum(len(tasks.questions) if s.id in blanked else len(lab) for s, lab in items)
+    def n_pairs_of(items) -> float:  # a blank sample counts once per task it has targets for (they sum to 1)
+        return sum(per_blank if s.id in blanked else len(lab) for s, lab in items)
 
     def batch(items):
         """Pixels, the real pairs (rows, tasks, targets) and the blank pairs (rows, tasks, targets, weights)."""
